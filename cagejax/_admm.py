@@ -8,18 +8,31 @@ The problem (Zhang et al. 2014, Eq. 9; FORMULAS.md §10), for coordinates `Z` of
 
 where `G` is the per-cell integrated gradient of the free vertices, `E` the gradient of the fixed
 boundary values, `M` an orthonormal basis of the null space of `[control points; 1]` and `H` a
-particular solution. Splitting `X = G Z + E`, `W = Z` gives the scaled, over-relaxed ADMM of
-Boyd et al. 2011 (§3.4.3), the iteration of the published LBC solver:
+particular solution. Splitting `X = G Z + E` and `W = Z`, the latter constraint weighted by
+`s^2` (`TVProblem.box_weight`), gives the scaled, over-relaxed ADMM of Boyd et al. 2011
+(§3.4.3), the iteration of the published LBC solver (which has `s = 1`):
 
-    Y   <- (G^T G + I)^{-1} [G^T (X - U1 - J) + (W - U2 - H)] M^T,   Z = Y M + H,  J = G H + E
+    Z   <- (G^T G + s^2 I)^{-1} [G^T (X - U1 - J) + s^2 (W - U2 - H)] M^T M + H,  J = G H + E
     X^  <- a (G Z + E) + (1 - a) X,       W^ <- a Z + (1 - a) W
     X   <- shrink(X^ + U1, g / rho),      W  <- clip(W^ + U2, 0, 1)
     U1  <- U1 + X^ - X,                   U2 <- U2 + W^ - W.
 
-`(G^T G + I)` is factored once on the host. Gradients with respect to the boundary values and the
-locality weights `g` come from implicit differentiation of the fixed point `S* = T(S*, theta)` of
-this map, `S = (X, W, U1, U2)`: the adjoint `u = dout^T + J_S^T u` is solved by the same kind of
-fixed-point iteration (the loop is never unrolled).
+With `s = 1` the box split is negligible next to `G^T G` (whose diagonal grows like the squared
+cell size) and the iteration crawls; `s^2 = mean diag(G^T G) / 10` balances the two splits.
+
+Stopping rule: a certified duality gap. `Lambda = rho U1` (scaled into the balls
+`||Lambda_fc|| <= g_fc`) and `mu = rho s^2 U2` (made to satisfy the stationarity
+`P (G^T Lambda + mu) = 0` by projection) are dual feasible, so
+
+    D = <Lambda, J> + <mu, H> - sum max(mu, 0)  <=  min energy  <=  energy(Z)
+
+(weak duality; `P` removes the affine-constraint directions). The ADMM stops when
+`(energy(Z) - D) / energy(Z)` and the box violation of `Z` are below their tolerances.
+
+`(G^T G + s^2 I)` is factored once on the host. Gradients with respect to the boundary values
+and the locality weights `g` come from implicit differentiation of the fixed point
+`S* = T(S*, theta)` of this map, `S = (X, W, U1, U2)`: the adjoint `u = dout^T + J_S^T u` is
+solved by the same kind of fixed-point iteration (the loop is never unrolled).
 """
 
 from __future__ import annotations
@@ -33,48 +46,42 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+# rho = RHO_SCALE * mean(g) / mean(||X_0||): dimensionless, calibrated on Spot embeddings of
+# 2.7k-3.6k vertices (the best fixed rho was within a factor 1.5 of it on every mesh tried)
+RHO_SCALE = 0.055
+
 
 class ADMMConfig(eqx.Module):
-    """Settings of the LBC ADMM (defaults: the published solver, `LBCSolver.h`).
+    """Settings of the LBC ADMM.
 
     **Fields:**
 
-    - `rho`: (initial) penalty weight; `None` (default) picks `10 mean(g) / mean(||X_0||)`
-      from the locality weights and the starting gradients (the published solver uses 10 and
-      CageModeler 100 at radius 250; the best value depends on the mesh resolution).
-    - `alpha`: over-relaxation in `(0, 2)` (published 1.0; CageModeler 1.65).
-    - `rel_primal_eps`, `rel_dual_eps`, `abs_eps`: stopping thresholds. As in the published
-      solver, the primal residual `||X - (GZ+E)||^2 + ||W - Z||^2` must fall below
-      `max(abs_eps, 3 m c rel_primal_eps)^2` and the dual residual
-      `rho^2 (||dGrad||^2 + ||dZ||^2)` below `max(abs_eps, n c rel_dual_eps)^2`
-      (`m` cells, `n` free vertices, `c` control points; points scaled to radius 250).
+    - `rho`: penalty weight; `None` (default) picks `RHO_SCALE * mean(g) / mean(||X_0||)` from
+      the locality weights and the starting gradients, which is invariant to the mesh scale
+      (the published solver uses a fixed 10, CageModeler 100, at radius 250).
+    - `alpha`: over-relaxation in `(0, 2)` (default 1.7; the published solver 1.0, CageModeler
+      1.65).
+    - `gap_rtol`: stop when the certified relative duality gap `(energy - D) / energy` is
+      below it (the energy of the returned coordinates is then within this fraction of the
+      optimum) ...
+    - `box_atol`: ... and `0 <= Z <= 1` holds up to it.
     - `max_iter`: iteration budget; `check_every`: iterations between convergence checks.
-    - `adaptive_rho`: residual balancing (Boyd et al. 2011, §3.4.1; normalized as in Wohlberg
-      2017) at every check: `rho` is multiplied (divided) by `balance_tau` when the primal (dual)
-      residual relative to its threshold exceeds `balance_mu` times the other, during the first
-      `balance_until` iterations (then `rho` is fixed, which guarantees convergence). The linear system does not depend on `rho`, so this costs
-      nothing; the published solver keeps `rho` fixed (`adaptive_rho=False`).
     - `adjoint_rtol`, `adjoint_max_iter`: stopping rule of the backward fixed-point solve.
     """
 
     rho: float | None = None
-    alpha: float = 1.0
-    rel_primal_eps: float = 1e-6
-    rel_dual_eps: float = 1e-6
-    abs_eps: float = 1e-8
+    alpha: float = 1.7
+    gap_rtol: float = 1e-3
+    box_atol: float = 1e-4
     max_iter: int = eqx.field(static=True, default=10000)
     check_every: int = eqx.field(static=True, default=10)
-    adaptive_rho: bool = eqx.field(static=True, default=True)
-    balance_mu: float = 10.0
-    balance_tau: float = 2.0
-    balance_until: int = eqx.field(static=True, default=2000)
     adjoint_rtol: float = 1e-7
     adjoint_max_iter: int = eqx.field(static=True, default=20000)
 
     def __check_init__(self):
         if self.rho is not None and isinstance(self.rho, int | float) and not self.rho > 0:
             raise ValueError(f"ADMMConfig.rho must be positive or None, got {self.rho}")
-        for name in ("rel_primal_eps", "rel_dual_eps", "abs_eps", "adjoint_rtol"):
+        for name in ("gap_rtol", "box_atol", "adjoint_rtol"):
             value = getattr(self, name)
             if isinstance(value, int | float) and not value > 0:
                 raise ValueError(f"ADMMConfig.{name} must be positive, got {value}")
@@ -87,17 +94,24 @@ class ADMMConfig(eqx.Module):
 
 
 class ADMMReport(eqx.Module):
-    """How the ADMM ended: `iterations`, residual norms (not squared) and their thresholds,
-    `converged`, `box_violation = max(0, -min Z, max Z - 1)` of the returned coordinates, and the
-    final penalty `rho`."""
+    """How the ADMM ended.
+
+    **Fields:** `iterations`; `energy` of the returned coordinates and the certified
+    `lower_bound` on the optimal energy; `gap = (energy - lower_bound) / energy`;
+    `box_violation = max(0, -min Z, max Z - 1)`; `converged` (both below their tolerances);
+    the relative `primal_residual` `||(GZ + E - X, s (Z - W))|| / max(||(GZ + E, s Z)||,
+    ||(X, s W)||)` and `dual_residual` `||P (G^T dX + s^2 dW)|| / max(||G^T U1||,
+    s^2 ||U2||)` of the last iteration (Boyd et al. 2011, §3.3); the penalty `rho`.
+    """
 
     iterations: Int[Array, ""]
+    energy: Float[Array, ""]
+    lower_bound: Float[Array, ""]
+    gap: Float[Array, ""]
+    box_violation: Float[Array, ""]
+    converged: Bool[Array, ""]
     primal_residual: Float[Array, ""]
     dual_residual: Float[Array, ""]
-    primal_threshold: Float[Array, ""]
-    dual_threshold: Float[Array, ""]
-    converged: Bool[Array, ""]
-    box_violation: Float[Array, ""]
     rho: Float[Array, ""]
 
 
@@ -108,17 +122,21 @@ class TVProblem(eqx.Module):
 
     **Fields:** `tets (m, 4)`, `coef (m, 4, 3)` integrated gradients `vol * grad(phi_k)`,
     `rowspace (c, 4)` an orthonormal basis `Q` of the row space of `[control points; 1]` (so
-    `I - Q Q^T = M^T M` projects onto its null space), `particular (f, c)` = `H`, and the
-    pre-factored `(G^T G + I)^{-1}` applied to an `(f, c)` array: a dense `(f, f)` inverse
-    (`kinv_dense`) or a host solver (`kinv_host`, a static callable).
+    `I - Q Q^T = M^T M` projects onto its null space), `particular (f, c)` = `H`, the weight
+    `box_weight` = `s^2` of the box split, the pre-factored `(G^T G + s^2 I)^{-1}` applied to an
+    `(f, c)` array: a dense `(f, f)` inverse (`kinv_dense`) or a host solver (`kinv_host`, a
+    static callable), and optionally `grad_t` = `G^T` restricted to the free rows as a sparse
+    `(f, 3m)` BCSR matrix (faster than the scatter-add on CPU).
     """
 
     tets: Int[Array, "m 4"]
     coef: Float[Array, "m 4 3"]
     rowspace: Float[Array, "c 4"]
     particular: Float[Array, "f c"]
+    box_weight: Float[Array, ""]
     kinv_dense: Float[Array, "f f"] | None
     kinv_host: Callable | None = eqx.field(static=True)
+    grad_t: Any = None
 
     @property
     def n_free(self) -> int:
@@ -141,6 +159,8 @@ class TVProblem(eqx.Module):
 
     def grad_t_free(self, x: Array) -> Array:
         """`G^T x` restricted to the free vertices: `(f, c)` from `(m, 3, c)`."""
+        if self.grad_t is not None:
+            return self.grad_t @ x.reshape(-1, x.shape[2])
         co = self.coef.astype(x.dtype)
         contrib = jnp.stack([sum(co[:, k, d, None] * x[:, d] for d in range(3)) for k in range(4)], axis=1)
         n = self.n_free + 1  # boundary rows are not needed: send them all to one dump row
@@ -192,10 +212,11 @@ def _offset(problem: TVProblem, z_bound: Array) -> Array:
 
 
 def _y_step(problem: TVProblem, z_bound, j, state):
-    """`Z = (G^T G + I)^{-1} [G^T (X - U1 - J) + W - U2 - H] M^T M + H` and `G Z + E`."""
+    """`Z = (G^T G + s^2 I)^{-1} [G^T (X - U1 - J) + s^2 (W - U2 - H)] M^T M + H` and `G Z + E`."""
     x, w, u1, u2 = state
     h = problem.particular.astype(w.dtype)
-    rhs = problem.grad_t_free(x - u1 - j) + (w - u2 - h)
+    s2 = problem.box_weight.astype(w.dtype)
+    rhs = problem.grad_t_free(x - u1 - j) + s2 * (w - u2 - h)
     z = problem.kinv(problem.project(rhs)) + h
     grad = problem.grad(problem.full(z, z_bound))
     return z, grad
@@ -218,75 +239,94 @@ def _sqnorm(a: Array) -> Array:
     return jnp.sum(a * a)
 
 
-def _thresholds(problem: TVProblem, config: ADMMConfig, dtype):
-    m, c = problem.tets.shape[0], problem.particular.shape[1]
-    f = problem.n_free
-    primal = jnp.maximum(config.abs_eps, 3 * m * c * config.rel_primal_eps)
-    dual = jnp.maximum(config.abs_eps, f * c * config.rel_dual_eps)
-    return jnp.asarray(primal, dtype), jnp.asarray(dual, dtype)
+def _norm(*arrays: Array) -> Array:
+    return jnp.sqrt(sum(_sqnorm(a) for a in arrays))
+
+
+def _energy(weights: Array, grad: Array) -> Array:
+    return jnp.sum(weights.astype(grad.dtype) * jnp.sqrt(jnp.sum(grad * grad, axis=1)))
+
+
+def _lower_bound(problem: TVProblem, weights, j, state, rho) -> Array:
+    """The dual bound `D(Lambda, mu) <= min energy` from the scaled duals of `state`."""
+    _, _, u1, u2 = state
+    s2 = problem.box_weight.astype(u2.dtype)
+    g = weights.astype(u1.dtype)
+    lam = rho * u1
+    norm = jnp.sqrt(jnp.sum(lam * lam, axis=1))
+    lam = lam * jnp.where(norm > g, g / jnp.where(norm > g, norm, 1.0), 1.0)[:, None, :]
+    mu = rho * s2 * u2
+    mu = mu - problem.project(problem.grad_t_free(lam) + mu)
+    h = problem.particular.astype(u2.dtype)
+    return jnp.sum(lam * j) + jnp.sum(mu * h) - jnp.sum(jnp.maximum(mu, 0.0))
+
+
+def _check(problem: TVProblem, theta, j, old, new, z, grad, rho):
+    """Convergence measures after one step from `old` to `new` (with its `Z`, `G Z + E`)."""
+    tiny = jnp.finfo(z.dtype).tiny
+    s2 = problem.box_weight.astype(z.dtype)
+    s = jnp.sqrt(s2)
+    x, w, u1, u2 = new
+    energy = _energy(theta[1], grad)
+    lower = _lower_bound(problem, theta[1], j, new, rho)
+    gap = (energy - lower) / jnp.maximum(energy, tiny)
+    box = jnp.maximum(0.0, jnp.maximum(-jnp.min(z), jnp.max(z) - 1.0))
+    primal = _norm(grad - x, s * (z - w)) / jnp.maximum(jnp.maximum(_norm(grad, s * z), _norm(x, s * w)), tiny)
+    change = problem.project(problem.grad_t_free(x - old[0]) + s2 * (w - old[1]))
+    scale = jnp.maximum(_norm(problem.grad_t_free(u1)), s2 * _norm(u2))
+    dual = _norm(change) / jnp.maximum(scale, tiny)
+    return energy, lower, gap, box, primal, dual
 
 
 def _run(problem: TVProblem, theta, state0, config: ADMMConfig):
     dtype = state0[1].dtype
-    primal_tol, dual_tol = _thresholds(problem, config, dtype)
     j = _offset(problem, theta[0])
     z0, grad0 = _y_step(problem, theta[0], j, state0)
-    inf = jnp.asarray(jnp.inf, dtype)
     if config.rho is None:
         norms = jnp.sqrt(jnp.sum(state0[0] ** 2, axis=1))
-        rho0 = 10 * jnp.mean(theta[1]) / jnp.maximum(jnp.mean(norms), jnp.finfo(dtype).tiny)
-        rho0 = jnp.where(rho0 > 0, rho0, 1.0).astype(dtype)
+        rho = RHO_SCALE * jnp.mean(theta[1]) / jnp.maximum(jnp.mean(norms), jnp.finfo(dtype).tiny)
+        rho = jnp.where(rho > 0, rho, 1.0).astype(dtype)
     else:
-        rho0 = jnp.asarray(config.rho, dtype)
+        rho = jnp.asarray(config.rho, dtype)
+    gap_tol = jnp.asarray(config.gap_rtol, dtype)
+    box_tol = jnp.asarray(config.box_atol, dtype)
 
     def block(carry):
-        state, z, grad, rho, it, _, _ = carry
+        state, _, _, it, _ = carry
 
         def inner(_, c):
-            s, zz, gg = c
-            return _step(problem, theta, j, s, rho, config)
+            return _step(problem, theta, j, c[0], rho, config)
 
-        # all but the last iteration of the block, then the last one with its residuals
-        state, z, grad = jax.lax.fori_loop(0, config.check_every - 1, inner, (state, z, grad))
+        # all but the last iteration of the block, then the last one with its measures
+        state, z, grad = jax.lax.fori_loop(0, config.check_every - 1, inner, (state, z0, grad0))
         new_state, z_new, grad_new = _step(problem, theta, j, state, rho, config)
-        x, w = new_state[0], new_state[1]
-        primal = _sqnorm(x - grad_new) + _sqnorm(w - z_new)
-        dual = rho**2 * (_sqnorm(grad_new - grad) + _sqnorm(z_new - z))
-        if config.adaptive_rho:
-            # balance the residuals relative to their thresholds (Wohlberg 2017), so that both
-            # reach them together
-            mu2 = config.balance_mu**2
-            rel_p, rel_d = primal / primal_tol**2, dual / dual_tol**2
-            factor = jnp.where(rel_p > mu2 * rel_d, config.balance_tau, 1.0)
-            factor = jnp.where(rel_d > mu2 * rel_p, 1.0 / config.balance_tau, factor)
-            done = (primal <= primal_tol**2) & (dual <= dual_tol**2)
-            factor = jnp.where(done | (it >= config.balance_until), 1.0, factor).astype(dtype)
-            # keep rho within 1e4 of its start (guards against drifting to 0 or inf)
-            factor = jnp.clip(rho * factor, rho0 * 1e-4, rho0 * 1e4) / rho
-            x, w, u1, u2 = new_state
-            new_state = (x, w, u1 / factor, u2 / factor)  # scaled duals U = lambda / rho
-            rho = rho * factor
-        return new_state, z_new, grad_new, rho, it + config.check_every, primal, dual
+        measures = _check(problem, theta, j, state, new_state, z_new, grad_new, rho)
+        return new_state, z_new, grad_new, it + config.check_every, measures
+
+    def done(measures):
+        _, _, gap, box, _, _ = measures
+        return (gap <= gap_tol) & (box <= box_tol)
 
     def cond(carry):
-        _, _, _, _, it, primal, dual = carry
-        done = (primal <= primal_tol**2) & (dual <= dual_tol**2)
-        return (~done) & (it < config.max_iter)
+        _, _, _, it, measures = carry
+        return (~done(measures)) & (it < config.max_iter)
 
-    carry = (state0, z0, grad0, rho0, jnp.asarray(0, jnp.int32), inf, inf)
-    state, z, _, rho, it, primal, dual = jax.lax.while_loop(cond, block, carry)
-    converged = (primal <= primal_tol**2) & (dual <= dual_tol**2)
+    inf = jnp.asarray(jnp.inf, dtype)
+    carry = (state0, z0, grad0, jnp.asarray(0, jnp.int32), (inf, -inf, inf, inf, inf, inf))
+    state, z, _, it, measures = jax.lax.while_loop(cond, block, carry)
+    energy, lower, gap, box, primal, dual = measures
     report = ADMMReport(
         iterations=it,
-        primal_residual=jnp.sqrt(primal),
-        dual_residual=jnp.sqrt(dual),
-        primal_threshold=primal_tol,
-        dual_threshold=dual_tol,
-        converged=converged,
-        box_violation=jnp.maximum(0.0, jnp.maximum(-jnp.min(z), jnp.max(z) - 1.0)),
+        energy=energy,
+        lower_bound=lower,
+        gap=gap,
+        box_violation=box,
+        converged=done(measures),
+        primal_residual=primal,
+        dual_residual=dual,
         rho=rho,
     )
-    return state, rho, report
+    return state, z, rho, report
 
 
 def initial_state(problem: TVProblem, theta, z_init: Array):
@@ -297,8 +337,7 @@ def initial_state(problem: TVProblem, theta, z_init: Array):
 
 
 def _forward(theta, problem, z_init, config):
-    state, rho, report = _run(problem, theta, initial_state(problem, theta, z_init), config)
-    z, _ = _y_step(problem, theta[0], _offset(problem, theta[0]), state)
+    state, z, rho, report = _run(problem, theta, initial_state(problem, theta, z_init), config)
     return (z, report), (state, rho)
 
 

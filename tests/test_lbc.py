@@ -122,14 +122,15 @@ def test_properties_at_mesh_vertices(name):
     w, report = _solved(name)
     w = np.asarray(w)
     assert bool(report.converged)
-    assert int(report.iterations) < LBCConfig().max_iter
-    assert float(report.primal_residual) <= float(report.primal_threshold)
-    assert float(report.dual_residual) <= float(report.dual_threshold)
+    config = LBCConfig()
+    assert int(report.iterations) < config.max_iter
+    assert float(report.gap) <= config.gap_rtol and float(report.box_violation) <= config.box_atol
+    assert float(report.lower_bound) <= float(report.energy)
+    np.testing.assert_allclose(float(report.energy), float(lbc_energy(setup, w)), rtol=1e-12)
     np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-12)  # partition of unity (eliminated)
     np.testing.assert_allclose(w @ np.asarray(cage.vertices), v, atol=1e-12)  # reproduction
-    tol = float(report.primal_residual)  # ||W - Z|| bounds the box violation of Z
-    assert 0 < tol and w.min() >= -tol and w.max() <= 1 + tol
-    assert float(report.box_violation) <= tol
+    tol = float(report.box_violation)
+    assert w.min() >= -tol and w.max() <= 1 + tol
     np.testing.assert_array_equal(w[bi], bv)  # Dirichlet rows: Lagrange and linear on faces
     cage_rows = np.argmin(np.linalg.norm(v[:, None] - np.asarray(cage.vertices)[None], axis=2), axis=0)
     np.testing.assert_allclose(w[cage_rows], np.eye(cage.n_vertices), atol=0)
@@ -149,19 +150,60 @@ def test_more_local_than_harmonic(name):
     assert float(lbc_energy(setup, w)) < float(lbc_energy(setup, hc))
 
 
+def _lp_lower_bound(setup, state_lambda):
+    """Independent certificate: for any `Lambda` with `||Lambda_fc|| <= g_fc`, weak duality gives
+    `min energy >= <Lambda, E> + sum_i min_{z in box, affine} <(G^T Lambda)_i, z>`, one small
+    linear program per free vertex (SciPy HiGHS), not the solver's own bound."""
+    from scipy.optimize import linprog
+
+    p = setup.problem
+    e = p.grad(p.full(jnp.zeros_like(p.particular), setup.boundary_values))
+    q = np.asarray(p.grad_t_free(state_lambda))
+    rows, h = np.asarray(p.rowspace), np.asarray(p.particular)
+    total = float(jnp.sum(state_lambda * e))
+    for i in range(p.n_free):
+        res = linprog(q[i], A_eq=rows.T, b_eq=rows.T @ h[i], bounds=(0, 1), method="highs")
+        assert res.status == 0
+        total += res.fun
+    return total
+
+
+def test_certified_optimality():
+    """The energy of the solution is within its reported gap of an LP-certified lower bound."""
+    from cagejax._admm import _run, initial_state
+
+    *_, setup = _setup("box")
+    w, report = _solved("box")
+    theta = (setup.boundary_values, setup.locality)
+    state, _, rho, _ = _run(setup.problem, theta, initial_state(setup.problem, theta, setup.z_init), LBCConfig())
+    lam = rho * state[2]
+    norm = jnp.sqrt(jnp.sum(lam * lam, axis=1))
+    lam = lam * jnp.minimum(1.0, setup.locality / jnp.maximum(norm, 1e-300))[:, None, :]
+    bound = _lp_lower_bound(setup, lam)
+    energy = float(lbc_energy(setup, w))
+    # the LP bound is at least as tight as the solver's own bound, and certifies the gap
+    assert float(report.lower_bound) <= bound * (1 + 1e-9) and bound <= energy * (1 + 1e-9)
+    assert (energy - bound) / energy <= float(report.gap) + 1e-9
+    # a feasible competitor (harmonic coordinates) has no lower energy than the bound
+    cage, v, t, bi, bv, _ = _setup("box")
+    assert float(lbc_energy(setup, _harmonic(v, t, bi, bv))) >= bound
+
+
 @pytest.mark.slow
 def test_energy_agrees_across_penalty_strategies():
-    """Adaptive penalty (default), a fixed penalty (the published iteration) and over-relaxation
-    reach the same optimal energy."""
-    *_, setup = _setup("box")
-    tight = dict(rel_primal_eps=1e-8, rel_dual_eps=1e-8, max_iter=20000)
+    """The default (automatic rho, over-relaxation, balanced box split), a fixed penalty without
+    over-relaxation, and the published box weight 1 reach the same optimal energy."""
+    cage, v, t, bi, bv, setup = _setup("box")
+    published = prepare_lbc(v, t, cage.vertices, bi, bv, box_weight=1.0)
+    tight = dict(gap_rtol=1e-6, box_atol=1e-8, max_iter=100000)
     w1, rep1 = solve_lbc(setup, config=LBCConfig(**tight))
-    w2, rep2 = solve_lbc(setup, config=LBCConfig(rho=0.1, adaptive_rho=False, **tight))
-    w3, rep3 = solve_lbc(setup, config=LBCConfig(alpha=1.5, adaptive_rho=False, **tight))
+    w2, rep2 = solve_lbc(setup, config=LBCConfig(rho=0.1, alpha=1.0, **tight))
+    w3, rep3 = solve_lbc(published, config=LBCConfig(**tight))
     assert bool(rep1.converged) and bool(rep2.converged) and bool(rep3.converged)
     assert float(rep2.rho) == 0.1
+    assert int(rep1.iterations) < int(rep3.iterations)
     e1, e2, e3 = (float(lbc_energy(setup, w)) for w in (w1, w2, w3))
-    assert abs(e1 - e2) <= 1e-5 * e1 and abs(e1 - e3) <= 1e-5 * e1, (e1, e2, e3)
+    assert abs(e1 - e2) <= 2e-6 * e1 and abs(e1 - e3) <= 2e-6 * e1, (e1, e2, e3)
 
 
 @pytest.mark.parametrize("scheme", ["constant", "linear", "square", "sqrt"])
@@ -171,7 +213,7 @@ def test_all_schemes(scheme):
     assert bool(report.converged)
     w = np.asarray(w)
     np.testing.assert_allclose(w @ np.asarray(cage.vertices), v, atol=1e-12)
-    assert w.min() >= -float(report.primal_residual)
+    assert w.min() >= -float(report.box_violation)
     g = np.asarray(setup.locality)
     if scheme == "constant":
         np.testing.assert_array_equal(g, 1.0)
@@ -210,7 +252,8 @@ def test_gradient_wrt_locality_weights():
     """Quick check of the implicit VJP (locality weights only, moderate tolerances)."""
     cage, v, t, bi, bv, setup = _setup("cube", "linear")
     # same static settings as the other tests on this mesh (one compilation of the forward solve)
-    cfg = LBCConfig(rel_primal_eps=1e-11, rel_dual_eps=1e-11, abs_eps=1e-12, adjoint_rtol=1e-9)
+    # implicit gradients are as accurate as the fixed point: a tight solve
+    cfg = LBCConfig(gap_rtol=1e-12, box_atol=1e-13, adjoint_rtol=1e-9, max_iter=100000)
     probe = jnp.asarray(np.random.default_rng(1).standard_normal((len(v), cage.n_vertices)))
     g0 = setup.locality
 
@@ -227,8 +270,8 @@ def test_gradient_wrt_locality_weights():
 def test_gradients_by_implicit_differentiation():
     """d(loss)/d(boundary values, locality weights) through the ADMM fixed point vs central FD."""
     cage, v, t, bi, bv, setup = _setup("cube", "linear")
-    cfg = LBCConfig(rel_primal_eps=1e-13, rel_dual_eps=1e-13, abs_eps=1e-14, max_iter=100000,
-                    adjoint_rtol=1e-11, adjoint_max_iter=100000)  # fmt: skip
+    cfg = LBCConfig(gap_rtol=1e-12, box_atol=1e-13, max_iter=200000, adjoint_rtol=1e-11,
+                    adjoint_max_iter=100000)  # fmt: skip
     rng = np.random.default_rng(0)
     probe = jnp.asarray(rng.standard_normal((len(v), cage.n_vertices)))
     zb0, g0 = setup.boundary_values, setup.locality
@@ -252,13 +295,14 @@ def test_gradients_by_implicit_differentiation():
 def test_float32():
     cage, v, t, bi, bv = _mesh("cube")
     setup = prepare_lbc(v, t, cage.vertices, bi, bv, dtype=jnp.float32)
-    w, report = solve_lbc(setup, config=LBCConfig(rel_primal_eps=1e-5, rel_dual_eps=1e-5))
+    w, report = solve_lbc(setup, config=LBCConfig(gap_rtol=1e-3, box_atol=1e-4))
+    assert bool(report.converged)
     assert w.dtype == jnp.float32
     w = np.asarray(w, float)
     assert np.all(np.isfinite(w))
     np.testing.assert_allclose(w @ np.asarray(cage.vertices), v, atol=1e-5)
     np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-5)
-    assert w.min() >= -float(report.primal_residual)
+    assert w.min() >= -1e-4
 
 
 def test_bad_options():
@@ -273,6 +317,10 @@ def test_bad_options():
         ADMMConfig(rho=-1.0)
     with pytest.raises(ValueError, match="max_iter"):
         ADMMConfig(max_iter=0)
+    with pytest.raises(ValueError, match="gap_rtol"):
+        ADMMConfig(gap_rtol=0.0)
+    with pytest.raises(LBCError, match="box_weight"):
+        prepare_lbc(v, t, cage.vertices, bi, bv, box_weight=-1.0)
     with pytest.raises(LBCError, match="not vertices of the tet mesh"):
         prepare_lbc(v, t, np.asarray(cage.vertices) * 1.1, bi, bv)
     with pytest.raises(LBCError, match="boundary values"):
@@ -299,7 +347,7 @@ def test_bind_with_given_embedding():
     assert w.shape == (20, cage.n_vertices)
     np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-12)
     np.testing.assert_allclose(w @ np.asarray(cage.vertices), pts, atol=1e-12)  # P1 interpolation
-    assert w.min() >= -float(binding.extra["lbc_primal_residual"])
+    assert w.min() >= -float(binding.extra["lbc_box_violation"])
     assert bool(binding.extra["lbc_converged"])
     # the plumbing: embedding boundary conditions (equal to this file's), mesh solve, interpolation
     from cagejax import embedding
@@ -324,7 +372,7 @@ def test_bind_tetrahedralizes_by_default():
     w = np.asarray(binding.weights)
     np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-10)
     np.testing.assert_allclose(w @ np.asarray(cage.vertices), pts, atol=1e-8)
-    assert w.min() >= -float(binding.extra["lbc_primal_residual"])
+    assert w.min() >= -float(binding.extra["lbc_box_violation"])
 
 
 def test_bind_bad_options():
@@ -356,7 +404,7 @@ def test_spot_size():
     assert bool(report.converged), report
     w = np.asarray(w)
     np.testing.assert_allclose(w @ np.asarray(cage.vertices), v, atol=1e-10)
-    assert w.min() >= -float(report.primal_residual)
+    assert w.min() >= -float(report.box_violation)
     hc = _harmonic(v, t, bi, bv)
     assert (w > 1e-3).sum(0).mean() < 0.5 * (hc > 1e-3).sum(0).mean()
     pts = np.asarray(mesh.vertices)[::50]

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from jax.experimental import sparse as jsparse
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._admm import ADMMConfig, ADMMReport, TVProblem, host_solver, solve_tv
@@ -35,6 +36,7 @@ LBCConfig = ADMMConfig
 SCHEMES = ("constant", "linear", "square", "sqrt")
 LINEAR_SOLVERS = ("auto", "sparse", "dense")
 NORMALIZED_RADIUS = 250.0  # DataSetup.cpp normalize_sample_points
+BOX_WEIGHT_SCALE = 0.1  # box_weight = BOX_WEIGHT_SCALE * mean diag(G^T G), see prepare_lbc
 
 
 class LBCError(ValueError):
@@ -197,6 +199,25 @@ def _sparse_solver(system: sp.csc_matrix):
     return solve
 
 
+def _free_gradient_transpose(coef: np.ndarray, tets: np.ndarray, n_free: int, dtype):
+    """`G^T` restricted to the free rows (vertices numbered free first) as an `(f, 3m)` BCSR."""
+    m = len(tets)
+    cols = (3 * np.arange(m)[:, None, None] + np.arange(3)[None, None, :]).repeat(4, axis=1)
+    rows = np.broadcast_to(tets[:, :, None], (m, 4, 3))
+    keep = rows.ravel() < n_free
+    mat = sp.csr_matrix(
+        (coef.ravel()[keep], (rows.ravel()[keep], cols.ravel()[keep])), shape=(n_free, 3 * m)
+    )
+    mat.sum_duplicates()
+    mat.sort_indices()
+    return jsparse.BCSR(
+        (jnp.asarray(mat.data, dtype), jnp.asarray(mat.indices, jnp.int32), jnp.asarray(mat.indptr, jnp.int32)),
+        shape=mat.shape,
+        indices_sorted=True,
+        unique_indices=True,
+    )
+
+
 def prepare_lbc(
     tet_vertices: Float[ArrayLike, "n 3"],
     tets: Int[ArrayLike, "m 4"],
@@ -206,6 +227,7 @@ def prepare_lbc(
     *,
     scheme: str = "square",
     linear_solver: str = "auto",
+    box_weight: float | None = None,
     dtype=None,
 ) -> LBCSetup:
     """Host preprocessing of LBC on a tet mesh of the cage interior (FORMULAS.md §10).
@@ -219,6 +241,9 @@ def prepare_lbc(
     - `scheme`: locality weighting `"constant" | "linear" | "square" | "sqrt"`.
     - `linear_solver`: how `(G^T G + I)^{-1}` is applied: `"sparse"` (host sparse LU through a
       callback), `"dense"` (explicit inverse on the device, for small meshes or GPUs) or `"auto"`.
+    - `box_weight`: the weight `s^2` of the box split `W = Z` in the ADMM (`cagejax._admm`);
+      default `mean diag(G^T G) / 10`, which balances it against the gradient split (the
+      published solver uses 1, which makes the box constraint converge very slowly).
     - `dtype`: floating dtype of the solve (default float64 when x64 is on).
 
     **Returns:** an `LBCSetup` for `solve_lbc`.
@@ -278,7 +303,11 @@ def prepare_lbc(
     particular = np.linalg.lstsq(a, b_rhs, rcond=None)[0].T  # (f, c), min-norm
 
     gram = gradient_gram(coef, t_, n)[free][:, free]
-    system = (gram + sp.identity(len(free))).tocsc()
+    if box_weight is None:
+        box_weight = BOX_WEIGHT_SCALE * float(gram.diagonal().mean())
+    elif not (isinstance(box_weight, int | float) and box_weight > 0):
+        raise LBCError(f"box_weight must be a positive number or None, got {box_weight!r}")
+    system = (gram + float(box_weight) * sp.identity(len(free))).tocsc()
     if linear_solver == "auto":
         on_cpu = jax.default_backend() == "cpu"
         linear_solver = "dense" if len(free) <= (4000 if on_cpu else 12000) else "sparse"
@@ -307,8 +336,10 @@ def prepare_lbc(
         coef=jnp.asarray(coef, dtype),
         rowspace=jnp.asarray(rowspace, dtype),
         particular=jnp.asarray(particular, dtype),
+        box_weight=jnp.asarray(box_weight, dtype),
         kinv_dense=None if kinv_dense is None else kinv_dense.astype(dtype),
         kinv_host=kinv_host,
+        grad_t=_free_gradient_transpose(coef, renumber[t_], len(free), dtype),
     )
     return LBCSetup(
         problem=problem,
@@ -334,7 +365,9 @@ def solve_lbc(
     **Returns:** `(weights (n, c), report)`. Rows sum to 1 and reproduce the mesh vertices to
     rounding (the affine constraints are eliminated); `0 <= w <= 1` holds to the solver
     tolerance (`report.box_violation`). Differentiable in `boundary_values` and `locality` by
-    implicit differentiation at the ADMM fixed point.
+    implicit differentiation at the ADMM fixed point; the gradients are as accurate as the
+    fixed point, so differentiate tight solves (e.g. `gap_rtol=1e-12`: a gap of 1e-9 gave
+    gradients good to 1e-3 relative, 1e-12 to 3e-6, on a small mesh).
     """
     if not isinstance(config, ADMMConfig):
         raise LBCError(f"config must be an LBCConfig, got {type(config).__name__}")
@@ -365,15 +398,13 @@ def lbc_energy(setup: LBCSetup, weights: Float[ArrayLike, "n c"], locality=None)
 # Public function and registration
 
 
-def _config_from_options(rho, alpha, rel_eps, abs_eps, max_iter, check_every, adaptive_rho) -> ADMMConfig:
+def _config_from_options(rho, alpha, gap_rtol, box_atol, max_iter, check_every) -> ADMMConfig:
     try:
         return ADMMConfig(
             rho=None if rho is None else float(rho),
-            adaptive_rho=bool(adaptive_rho),
             alpha=float(alpha),
-            rel_primal_eps=float(rel_eps),
-            rel_dual_eps=float(rel_eps),
-            abs_eps=float(abs_eps),
+            gap_rtol=float(gap_rtol),
+            box_atol=float(box_atol),
             max_iter=int(max_iter),
             check_every=int(check_every),
         )
@@ -405,7 +436,7 @@ def lbc(
       `cagejax.embedding.tetrahedralize(cage)`.
     - `scheme`: locality weights `"constant" | "linear" | "square" | "sqrt"` (default `"square"`,
       as CageModeler).
-    - `config`: `LBCConfig` (ADMM settings; default the published solver's).
+    - `config`: `LBCConfig` (ADMM settings and stopping rule; see `ADMMConfig`).
     - `linear_solver`: `"auto" | "sparse" | "dense"` (see `prepare_lbc`).
     - `return_report`: also return the `ADMMReport`.
 
@@ -437,8 +468,8 @@ def lbc(
     if not bool(report.converged):
         warnings.warn(
             f"LBC ADMM stopped after {int(report.iterations)} iterations without converging "
-            f"(primal {float(report.primal_residual):.3g} / {float(report.primal_threshold):.3g}, "
-            f"dual {float(report.dual_residual):.3g} / {float(report.dual_threshold):.3g})",
+            f"(duality gap {float(report.gap):.3g} / {float(config.gap_rtol):.3g}, "
+            f"box violation {float(report.box_violation):.3g} / {float(config.box_atol):.3g})",
             RuntimeWarning,
             stacklevel=2,
         )
@@ -447,13 +478,15 @@ def lbc(
     return (out, report) if return_report else out
 
 
-def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1.0, rel_eps=1e-6,
-             abs_eps=1e-8, max_iter=10000, check_every=10, adaptive_rho=True, linear_solver="auto"):  # fmt: skip
-    config = _config_from_options(rho, alpha, rel_eps, abs_eps, max_iter, check_every, adaptive_rho)
+def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1.7, gap_rtol=1e-3,
+             box_atol=1e-4, max_iter=10000, check_every=10, linear_solver="auto"):  # fmt: skip
+    config = _config_from_options(rho, alpha, gap_rtol, box_atol, max_iter, check_every)
     weights, report = lbc(points, cage, embedding=embedding, scheme=scheme, config=config,
                           linear_solver=linear_solver, return_report=True)  # fmt: skip
     extra: dict[str, Any] = {
         "lbc_iterations": report.iterations,
+        "lbc_gap": report.gap,
+        "lbc_box_violation": report.box_violation,
         "lbc_primal_residual": report.primal_residual,
         "lbc_dual_residual": report.dual_residual,
         "lbc_converged": report.converged,
@@ -483,12 +516,11 @@ register(
             "embedding": None,
             "scheme": "square",
             "rho": None,
-            "alpha": 1.0,
-            "rel_eps": 1e-6,
-            "abs_eps": 1e-8,
+            "alpha": 1.7,
+            "gap_rtol": 1e-3,
+            "box_atol": 1e-4,
             "max_iter": 10000,
             "check_every": 10,
-            "adaptive_rho": True,
             "linear_solver": "auto",
         },
     )
