@@ -1,26 +1,22 @@
 """LBC (local barycentric coordinates) ADMM: time per iteration and to convergence.
 
-Problem: the Spot cage (120 vertices) embedded in a ~3.4k-vertex / ~15k-tet pytetwild mesh,
-square locality scheme. Reference measured in the same run: the same ADMM iteration written
+Problem: the Spot cage (120 vertices) embedded in a ~3.1k-vertex / ~15k-tet pytetwild mesh,
+square locality scheme. References measured in the same run: the same ADMM iteration written
 with NumPy/SciPy (sparse gradient operator, the same pre-factored solve), which also checks the
-JAX iterates. The issue quotes the published C++ solver (Eigen + OpenMP) at about 40 s for
-CageModeler's budget of 400 iterations at this size on a 2-core CPU; that figure is quoted, not
-measured here. Timings on this shared machine are noisy (other jobs run on the same 2 cores).
+JAX iterates; and the published iteration (box weight 1, rho 10, alpha 1) and CageModeler's
+settings (rho 100, alpha 1.65) for their 400-iteration budget, run by this implementation. The
+issue quotes the published C++ solver (Eigen + OpenMP) at about 40 s for 400 iterations at this
+size on a 2-core CPU; that figure is quoted, not measured here.
 
-    python benchmarks/bench_lbc.py [--smoke] [--max-iter N] [--edge-length F]
+"Converged" is the certified relative duality gap (energy above a proven lower bound on the
+optimum, see `cagejax._admm`) with the box violation below 1e-4.
 
-Recorded (2-core shared CPU, load 4-16, float64; fTetWild meshes differ from run to run):
-- 3059 vertices / 14327 tets (balance_mu=3 version): JAX 287 ms/iter dense, 309 sparse; NumPy
-  reference 396 ms/iter (JAX == NumPy iterates to 4e-15); defaults converged in 190 iterations,
-  44.6 s; CageModeler budget (400 its, rho 100, alpha 1.65) 112 s, not converged, energy 5.5%
-  above the converged one.
-- 3629 vertices / 17006 tets (final defaults, balance_mu=10): JAX 219 ms/iter dense, 247 sparse;
-  NumPy 725 ms/iter; CageModeler budget 112 s, energy +1.7%; the defaults did NOT converge in
-  3000 iterations (primal 97 / 6.1, box violation 43) -- open problem, see the report.
+    python benchmarks/bench_lbc.py [--smoke] [--max-iter N] [--edge-length F] [--embedding mesh.npz]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -57,8 +53,9 @@ def numpy_admm(lbc_setup, config, iters):
     x, w = g_free @ z + e, z.copy()
     u1, u2 = np.zeros_like(x), np.zeros_like(w)
     rho, a = float(config.rho), float(config.alpha)
+    s2 = float(p.box_weight)
     for _ in range(iters):
-        rhs = g_free_t @ (x - u1 - j) + (w - u2 - h)
+        rhs = g_free_t @ (x - u1 - j) + s2 * (w - u2 - h)
         rhs = rhs - (rhs @ q) @ q.T
         z = kinv(rhs) + h
         grad = g_free @ z + e
@@ -69,8 +66,6 @@ def numpy_admm(lbc_setup, config, iters):
         x = (v * scale[:, None, :]).reshape(3 * m, -1)
         w = np.clip(wh + u2, 0.0, 1.0)
         u1, u2 = u1 + xh - x, u2 + wh - w
-    rhs = g_free_t @ (x - u1 - j) + (w - u2 - h)  # the coordinates are read off a last Y-step
-    z = kinv(rhs - (rhs @ q) @ q.T) + h
     out = np.zeros((n, zb.shape[1]))
     out[np.asarray(lbc_setup.free)] = z
     out[np.asarray(lbc_setup.bound)] = zb
@@ -97,6 +92,7 @@ def main():
     ap.add_argument("--max-iter", type=int, default=3000, help="iteration cap of the converged run")
     ap.add_argument("--edge-length", type=float, default=0.032, help="tetrahedralize edge_length_fac")
     ap.add_argument("--solvers", default="dense,sparse", help="linear solvers to time")
+    ap.add_argument("--embedding", help="an .npz with the tet mesh (v, t) to use instead of meshing")
     args = ap.parse_args()
     setup(args)
     from cagejax import embedding, shapes
@@ -110,7 +106,13 @@ def main():
         cage = shapes.spot()[1]
         edge, max_iter, per_iter, numpy_iters = args.edge_length, args.max_iter, 20, 10
     t0 = time.perf_counter()
-    tv, tt = grid_embedding(6) if args.smoke else embedding.tetrahedralize(cage, edge_length_fac=edge)
+    if args.embedding:
+        with np.load(args.embedding) as data:
+            tv, tt = data["v"], data["t"]
+    elif args.smoke:
+        tv, tt = grid_embedding(6)
+    else:
+        tv, tt = embedding.tetrahedralize(cage, edge_length_fac=edge)
     t_mesh = time.perf_counter() - t0
     bidx, bval = embedding.boundary_conditions(tv, tt, cage)
     print(f"cage {cage.n_vertices} vertices; embedding {len(tv)} vertices, {len(tt)} tets, "
@@ -124,8 +126,8 @@ def main():
         s = prepare_lbc(tv, tt, cage.vertices, bidx, bval, scheme="square", linear_solver=solver, dtype=dtype)
         t_prep = time.perf_counter() - t0
         setups[solver] = s
-        # fixed number of iterations: tolerances that cannot be met
-        fixed = LBCConfig(max_iter=per_iter, rel_primal_eps=1e-30, rel_dual_eps=1e-30, abs_eps=1e-30)
+        # fixed number of iterations: a tolerance that cannot be met
+        fixed = LBCConfig(max_iter=per_iter, gap_rtol=1e-30)
         t0 = time.perf_counter()
         jax.block_until_ready(solve_lbc(s, config=fixed))
         t_first = time.perf_counter() - t0
@@ -137,8 +139,7 @@ def main():
 
     s = setups[args.solvers.split(",")[0]]
     # the NumPy reference, checked against the JAX iterates (fixed rho)
-    ref_cfg = LBCConfig(rho=0.1, adaptive_rho=False, max_iter=numpy_iters, check_every=numpy_iters,
-                        rel_primal_eps=1e-30, rel_dual_eps=1e-30, abs_eps=1e-30)  # fmt: skip
+    ref_cfg = LBCConfig(rho=0.05, max_iter=numpy_iters, check_every=numpy_iters, gap_rtol=1e-30)
     t0 = time.perf_counter()
     w_np = numpy_admm(s, ref_cfg, numpy_iters)
     ms_np = (time.perf_counter() - t0) / numpy_iters * 1e3
@@ -146,35 +147,39 @@ def main():
     rows.append({"what": "numpy/scipy ADMM iteration (reference)", "ms/iter": ms_np,
                  "max |w_jax - w_numpy|": float(np.abs(w_jax - w_np).max())})  # fmt: skip
 
-    # CageModeler's budget: 400 iterations, rho = 100, alpha = 1.65 (fixed penalty)
+    runs = []
+    # the published iteration and CageModeler's settings: box weight 1, fixed rho, 400 iterations
     budget = 40 if args.smoke else 400
-    cm = LBCConfig(rho=100.0, alpha=1.65, adaptive_rho=False, max_iter=budget, rel_primal_eps=1e-11,
-                   rel_dual_eps=1e-11)  # fmt: skip
-    t0 = time.perf_counter()
-    w_cm, rep_cm = jax.block_until_ready(solve_lbc(s, config=cm))
-    t_cm = time.perf_counter() - t0
-    # converged run with the defaults (automatic, adaptive penalty)
-    conv = LBCConfig(max_iter=max_iter)
-    t0 = time.perf_counter()
-    w_c, rep = jax.block_until_ready(solve_lbc(s, config=conv))
-    t_conv = time.perf_counter() - t0
-    e_conv, e_cm = float(lbc_energy(s, w_c)), float(lbc_energy(s, w_cm))
-    for name, r, t, e in (("CageModeler budget (rho 100, alpha 1.65)", rep_cm, t_cm, e_cm),
-                          ("defaults to convergence", rep, t_conv, e_conv)):  # fmt: skip
+    published = prepare_lbc(tv, tt, cage.vertices, bidx, bval, scheme="square", box_weight=1.0, dtype=dtype)
+    for name, rho, alpha in (("published iteration (rho 10, alpha 1)", 10.0, 1.0),
+                             ("CageModeler settings (rho 100, alpha 1.65)", 100.0, 1.65)):  # fmt: skip
+        runs.append((f"{name}, {budget} its", published, LBCConfig(rho=rho, alpha=alpha, max_iter=budget, gap_rtol=1e-30)))
+    for gap in (1e-2, 1e-3):
+        runs.append((f"cagejax defaults, gap {gap:g}", s, LBCConfig(gap_rtol=gap, max_iter=max_iter)))
+    results = []
+    for name, st, cfg in runs:
+        # compile first (max_iter is traced: same program)
+        jax.block_until_ready(solve_lbc(st, config=dataclasses.replace(cfg, max_iter=cfg.check_every)))
+        t0 = time.perf_counter()
+        w, r = jax.block_until_ready(solve_lbc(st, config=cfg))
+        results.append((name, w, r, time.perf_counter() - t0))
+    e_ref = float(lbc_energy(s, results[-1][1]))
+    for name, w, r, t in results:
         rows.append({
             "what": name, "iterations": int(r.iterations), "seconds": t, "converged": bool(r.converged),
-            "primal": f"{float(r.primal_residual):.3g}/{float(r.primal_threshold):.3g}",
-            "dual": f"{float(r.dual_residual):.3g}/{float(r.dual_threshold):.3g}",
-            "energy / converged": e / e_conv, "box viol.": float(r.box_violation),
+            "gap": float(r.gap), "box viol.": float(r.box_violation),
+            "energy / converged": float(lbc_energy(s, w)) / e_ref,
         })  # fmt: skip
     columns = ["what", "ms/iter", "setup s", "compile+first s", "iterations", "seconds", "converged",
-               "primal", "dual", "energy / converged", "box viol.", "max |w_jax - w_numpy|"]  # fmt: skip
+               "gap", "box viol.", "energy / converged", "max |w_jax - w_numpy|"]  # fmt: skip
     print_table(rows, columns)
     jax_ms = rows[0]["ms/iter"]
-    print(f"ratio numpy/jax time per iteration: {ms_np / jax_ms:.2f}; "
-          f"400 iterations: {400 * jax_ms / 1e3:.1f} s here vs ~40 s quoted for the published "
-          f"solver (2-core CPU); peak RSS {peak_rss_mb():.0f} MB")  # fmt: skip
-    support = (np.asarray(w_c) > 1e-3).sum(0).mean()
+    t_conv = results[-1][3]
+    print(f"ratio numpy/jax time per iteration: {ms_np / jax_ms:.2f}; 400 iterations: "
+          f"{400 * jax_ms / 1e3:.1f} s here; converged (gap 1e-3) in {t_conv:.1f} s vs ~40 s quoted "
+          f"for 400 iterations of the published solver (2-core CPU); peak RSS {peak_rss_mb():.0f} MB")  # fmt: skip
+    w_c = np.asarray(results[-1][1])
+    support = (w_c > 1e-3).sum(0).mean()
     print(f"mean support of a converged weight: {support:.0f} of {len(tv)} vertices (w > 1e-3)")
 
 

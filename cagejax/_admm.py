@@ -73,10 +73,10 @@ class ADMMConfig(eqx.Module):
     alpha: float = 1.7
     gap_rtol: float = 1e-3
     box_atol: float = 1e-4
-    max_iter: int = eqx.field(static=True, default=10000)
+    max_iter: int = 10000
     check_every: int = eqx.field(static=True, default=10)
     adjoint_rtol: float = 1e-7
-    adjoint_max_iter: int = eqx.field(static=True, default=20000)
+    adjoint_max_iter: int = 20000
 
     def __check_init__(self):
         if self.rho is not None and isinstance(self.rho, int | float) and not self.rho > 0:
@@ -89,6 +89,8 @@ class ADMMConfig(eqx.Module):
             raise ValueError(f"ADMMConfig.alpha (over-relaxation) must be in (0, 2), got {self.alpha}")
         for name in ("max_iter", "check_every", "adjoint_max_iter"):
             value = getattr(self, name)
+            if isinstance(value, jax.Array) and name != "check_every":
+                continue
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"ADMMConfig.{name} must be a positive integer, got {value!r}")
 

@@ -375,8 +375,19 @@ def solve_lbc(
     zb = setup.boundary_values if boundary_values is None else jnp.asarray(boundary_values, dtype)
     g = setup.locality if locality is None else jnp.asarray(locality, dtype)
     # tolerances and penalties as arrays, so that changing them does not recompile
-    config = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if isinstance(x, float) else x, config)
+    config = jax.tree_util.tree_map(_as_array(dtype), config)
     return _solve_lbc(setup, zb, g, config)
+
+
+def _as_array(dtype):
+    def convert(x):
+        if isinstance(x, float):
+            return jnp.asarray(x, dtype)
+        if isinstance(x, int) and not isinstance(x, bool):
+            return jnp.asarray(x, jnp.int32)
+        return x
+
+    return convert
 
 
 @eqx.filter_jit
