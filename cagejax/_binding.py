@@ -69,8 +69,14 @@ class Binding(eqx.Module):
             raise BindingError(f"deformed cage vertices must have shape (..., {c}, 3), got {deformed.shape}")
         if not jnp.issubdtype(deformed.dtype, jnp.floating):
             deformed = deformed.astype(self.weights.dtype)
-        pose = get_method(self.method).pose or linear_pose
-        fn = functools.partial(pose, self)
+        pose = get_method(self.method).pose
+        if pose is None and deformed.ndim > 2:
+            # one (n, c) x (c, batch * 3) product reads the weights once (faster than a vmap)
+            dtype = jnp.result_type(self.weights.dtype, deformed.dtype)
+            flat = deformed.reshape(-1, c, 3).astype(dtype)
+            out = jnp.einsum("nc,bcd->bnd", self.weights.astype(dtype), flat)
+            return out.reshape(*deformed.shape[:-2], self.n_points, 3)
+        fn = functools.partial(pose or linear_pose, self)
         for _ in range(deformed.ndim - 2):
             fn = jax.vmap(fn)
         return fn(deformed)

@@ -68,6 +68,10 @@ def test_deform_gradient_wrt_deformed_cage(cube_binding):
     b = cube_binding
     c = np.asarray(b.cage.vertices) * 1.1
     check_grads(lambda d: jnp.sum(b.deform(d) ** 2), (c,), order=2, modes=("fwd", "rev"))
+    # the batched path (one stacked product) has the same derivatives
+    batch = np.stack([c, 0.9 * c, c + 0.05])
+    check_grads(lambda d: jnp.sum(b.deform(d) ** 3), (batch,), order=2, modes=("fwd", "rev"))
+    np.testing.assert_allclose(b.deform(batch[None])[0, 1], b.deform(batch[1]), atol=1e-13)
 
 
 def test_bind_differentiable_wrt_rest_cage_and_points():
