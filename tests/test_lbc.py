@@ -10,6 +10,7 @@ from cagejax._admm import ADMMConfig
 from cagejax.coordinates._lbc import (
     LBCConfig,
     LBCError,
+    affine_projection,
     gradient_coefficients,
     heat_geodesics,
     lbc_energy,
@@ -355,9 +356,19 @@ def test_bind_with_given_embedding():
     ebi, ebv = embedding.boundary_conditions(v, t, cage)
     np.testing.assert_array_equal(ebi, bi)
     np.testing.assert_allclose(ebv, bv, atol=1e-12)
+    # the default float32 solve, projected back onto the affine constraints in float64
+    setup32 = prepare_lbc(v, t, cage.vertices, ebi, ebv, scheme="square", dtype=jnp.float32)
+    w32 = affine_projection(solve_lbc(setup32)[0], v, cage.vertices, ebi, ebv)
+    np.testing.assert_allclose(w, embedding.interpolate(pts, v, t, w32), atol=1e-12)
+    np.testing.assert_allclose(w32.sum(1), 1.0, atol=1e-13)
+    np.testing.assert_allclose(w32 @ np.asarray(cage.vertices), v, atol=1e-13)
+    # a float64 solve reaches the same energy to the certified gap
     setup = prepare_lbc(v, t, cage.vertices, ebi, ebv, scheme="square")
-    by_hand = embedding.interpolate(pts, v, t, solve_lbc(setup)[0])
-    np.testing.assert_allclose(w, by_hand, atol=1e-12)
+    w64, rep64 = solve_lbc(setup)
+    e32, e64 = float(lbc_energy(setup, w32)), float(lbc_energy(setup, w64))
+    assert abs(e32 - e64) <= float(LBCConfig().gap_rtol) * e64
+    b64 = cj.bind(pts, cage, method="lbc", embedding=(v, t), solve_dtype="float64")
+    np.testing.assert_allclose(b64.weights, embedding.interpolate(pts, v, t, w64), atol=1e-12)
     moved = np.asarray(cage.vertices) + 0.1 * rng.standard_normal(np.asarray(cage.vertices).shape)
     np.testing.assert_allclose(binding.deform(moved), w @ moved, atol=1e-12)
 
@@ -388,6 +399,8 @@ def test_bind_bad_options():
         cj.bind(pts, cage, method="lbc", embedding=v)
     with pytest.raises(TypeError, match="unknown option"):
         cj.bind(pts, cage, method="lbc", embedding=(v, t), penalty=1.0)
+    with pytest.raises(LBCError, match="solve_dtype"):
+        cj.bind(pts, cage, method="lbc", embedding=(v, t), solve_dtype="float16")
 
 
 @pytest.mark.slow

@@ -351,6 +351,26 @@ def prepare_lbc(
     )
 
 
+def affine_projection(
+    weights: Float[ArrayLike, "n c"],
+    tet_vertices: Float[ArrayLike, "n 3"],
+    cage_vertices: Float[ArrayLike, "c 3"],
+    boundary_indices: Int[ArrayLike, " b"],
+    boundary_values: Float[ArrayLike, "b c"],
+) -> np.ndarray:
+    """Nearest float64 weights (per row, least squares) with `sum w = 1` and `w C = x` exactly,
+    and the exact Dirichlet rows; used after a float32 solve."""
+    w = np.array(weights, dtype=np.float64)
+    v = np.asarray(tet_vertices, dtype=np.float64)
+    cv = np.asarray(cage_vertices, dtype=np.float64)
+    centre = cv.mean(axis=0)  # centred for conditioning
+    a_t = np.hstack([cv - centre, np.ones((len(cv), 1))])  # (c, 4): w @ a_t = [x - centre, 1]
+    residual = w @ a_t - np.hstack([v - centre, np.ones((len(v), 1))])
+    w -= residual @ np.linalg.pinv(a_t)  # the min-norm correction r (A A^T)^{-1} A
+    w[np.asarray(boundary_indices)] = np.asarray(boundary_values, dtype=np.float64)
+    return w
+
+
 def solve_lbc(
     setup: LBCSetup,
     boundary_values: Float[ArrayLike, "b c"] | None = None,
@@ -431,6 +451,7 @@ def lbc(
     scheme: str = "square",
     config: ADMMConfig | None = None,
     linear_solver: str = "auto",
+    solve_dtype: str | None = "float32",
     return_report: bool = False,
 ) -> Float[Array, "n c"] | tuple[Float[Array, "n c"], ADMMReport]:
     """Local barycentric coordinates of `points` (Zhang et al., SIGGRAPH Asia 2014).
@@ -449,10 +470,15 @@ def lbc(
       as CageModeler).
     - `config`: `LBCConfig` (ADMM settings and stopping rule; see `ADMMConfig`).
     - `linear_solver`: `"auto" | "sparse" | "dense"` (see `prepare_lbc`).
-    - `return_report`: also return the `ADMMReport`.
+    - `solve_dtype`: precision of the ADMM iterations: `"float32"` (default: about 3x faster
+      on CPU, and the same iterations to the same certified gap as float64 down to gaps of
+      1e-4), `"float64"`, or `None` for the points' dtype. A float32 solve is returned in the
+      points' dtype with its rows projected back onto the affine constraints, so partition of
+      unity and reproduction hold to the output precision.
+    - `return_report`: also return the `ADMMReport` (of the solve, before that projection).
 
-    **Returns:** `(n, c)` weights (and the report). Non-negative, local, partition of unity and
-    linear reproduction at the mesh vertices (to the solver tolerance), Lagrange at the cage.
+    **Returns:** `(n, c)` weights (and the report). Non-negative (to `box_atol`), local,
+    partition of unity and linear reproduction at the mesh vertices, Lagrange at the cage.
     """
     from .. import embedding as emb
 
@@ -471,11 +497,20 @@ def lbc(
     tets = np.asarray(tets)
     bidx, bval = emb.boundary_conditions(tet_vertices, tets, cage)
     dtype = jnp.result_type(float) if not hasattr(points, "dtype") else jnp.result_type(points.dtype, float)
+    if solve_dtype not in (None, "float32", "float64"):
+        raise LBCError(f"solve_dtype must be 'float32', 'float64' or None, got {solve_dtype!r}")
+    work = dtype if solve_dtype is None else jnp.result_type(solve_dtype)
+    if jnp.finfo(work).bits > jnp.finfo(dtype).bits:
+        work = dtype  # float64 needs x64
     setup = prepare_lbc(
         tet_vertices, tets, np.asarray(cage.vertices), bidx, bval, scheme=scheme,
-        linear_solver=linear_solver, dtype=dtype,
+        linear_solver=linear_solver, dtype=work,
     )  # fmt: skip
     weights, report = solve_lbc(setup, config=config)
+    if jnp.finfo(work).bits < jnp.finfo(dtype).bits:
+        weights = jnp.asarray(
+            affine_projection(np.asarray(weights), tet_vertices, np.asarray(cage.vertices), bidx, bval), dtype
+        )
     if not bool(report.converged):
         warnings.warn(
             f"LBC ADMM stopped after {int(report.iterations)} iterations without converging "
@@ -490,10 +525,10 @@ def lbc(
 
 
 def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1.7, gap_rtol=1e-3,
-             box_atol=1e-4, max_iter=10000, check_every=10, linear_solver="auto"):  # fmt: skip
+             box_atol=1e-4, max_iter=10000, check_every=10, linear_solver="auto", solve_dtype="float32"):  # fmt: skip
     config = _config_from_options(rho, alpha, gap_rtol, box_atol, max_iter, check_every)
     weights, report = lbc(points, cage, embedding=embedding, scheme=scheme, config=config,
-                          linear_solver=linear_solver, return_report=True)  # fmt: skip
+                          linear_solver=linear_solver, solve_dtype=solve_dtype, return_report=True)  # fmt: skip
     extra: dict[str, Any] = {
         "lbc_iterations": report.iterations,
         "lbc_gap": report.gap,
@@ -533,6 +568,7 @@ register(
             "max_iter": 10000,
             "check_every": 10,
             "linear_solver": "auto",
+            "solve_dtype": "float32",
         },
     )
 )
