@@ -12,6 +12,14 @@ size on a 2-core CPU; that figure is quoted, not measured here.
 optimum, see `cagejax._admm`) with the box violation below 1e-4.
 
     python benchmarks/bench_lbc.py [--smoke] [--max-iter N] [--edge-length F] [--embedding mesh.npz]
+
+Recorded (2-core CPU shared with other jobs, 3117 vertices / 14553 tets, same run for all rows):
+- per iteration: JAX dense 162 ms (float64), 78 ms (float32); NumPy/SciPy 581 ms (3.6x); JAX and
+  NumPy iterates agree to 4e-15.
+- published iteration, 400 its: 37.3 s, energy 6.6% above the converged one, box violation 1.1e-2;
+  CageModeler settings, 400 its: 34.2 s, energy +12%.
+- cagejax defaults, certified gap 1e-3: 600 its, 64.3 s in float64, 25.4 s in float32 (what bind
+  runs), box violation 2.3e-5; gap 1e-2: 270 its, 13.5 s (float32), energy +0.3%.
 """
 
 from __future__ import annotations
@@ -154,8 +162,15 @@ def main():
     for name, rho, alpha in (("published iteration (rho 10, alpha 1)", 10.0, 1.0),
                              ("CageModeler settings (rho 100, alpha 1.65)", 100.0, 1.65)):  # fmt: skip
         runs.append((f"{name}, {budget} its", published, LBCConfig(rho=rho, alpha=alpha, max_iter=budget, gap_rtol=1e-30)))
-    for gap in (1e-2, 1e-3):
-        runs.append((f"cagejax defaults, gap {gap:g}", s, LBCConfig(gap_rtol=gap, max_iter=max_iter)))
+    runs.append(("cagejax, float64 solve, gap 0.001", s, LBCConfig(max_iter=max_iter)))
+    s32 = prepare_lbc(tv, tt, cage.vertices, bidx, bval, scheme="square", dtype=jnp.float32)
+    for gap in (1e-2, 1e-3):  # the float32 solve is what bind(method="lbc") runs by default
+        runs.append((f"cagejax, float32 solve, gap {gap:g}", s32, LBCConfig(gap_rtol=gap, max_iter=max_iter)))
+    fixed = LBCConfig(max_iter=per_iter, gap_rtol=1e-30)
+    jax.block_until_ready(solve_lbc(s32, config=fixed))
+    t0 = time.perf_counter()
+    jax.block_until_ready(solve_lbc(s32, config=fixed))
+    rows.insert(1, {"what": "jax ADMM iteration (dense, float32)", "ms/iter": (time.perf_counter() - t0) / per_iter * 1e3})
     results = []
     for name, st, cfg in runs:
         # compile first (max_iter is traced: same program)
@@ -163,22 +178,23 @@ def main():
         t0 = time.perf_counter()
         w, r = jax.block_until_ready(solve_lbc(st, config=cfg))
         results.append((name, w, r, time.perf_counter() - t0))
-    e_ref = float(lbc_energy(s, results[-1][1]))
+    e_ref = float(lbc_energy(s, results[2][1]))
     for name, w, r, t in results:
         rows.append({
             "what": name, "iterations": int(r.iterations), "seconds": t, "converged": bool(r.converged),
             "gap": float(r.gap), "box viol.": float(r.box_violation),
-            "energy / converged": float(lbc_energy(s, w)) / e_ref,
+            "energy / converged": float(lbc_energy(s, jnp.asarray(w, s.z_init.dtype))) / e_ref,
         })  # fmt: skip
     columns = ["what", "ms/iter", "setup s", "compile+first s", "iterations", "seconds", "converged",
                "gap", "box viol.", "energy / converged", "max |w_jax - w_numpy|"]  # fmt: skip
     print_table(rows, columns)
     jax_ms = rows[0]["ms/iter"]
-    t_conv = results[-1][3]
-    print(f"ratio numpy/jax time per iteration: {ms_np / jax_ms:.2f}; 400 iterations: "
-          f"{400 * jax_ms / 1e3:.1f} s here; converged (gap 1e-3) in {t_conv:.1f} s vs ~40 s quoted "
-          f"for 400 iterations of the published solver (2-core CPU); peak RSS {peak_rss_mb():.0f} MB")  # fmt: skip
-    w_c = np.asarray(results[-1][1])
+    t_pub, t64, t32 = results[0][3], results[2][3], results[-1][3]
+    print(f"ratio numpy/jax time per iteration: {ms_np / jax_ms:.2f}; converged (gap 1e-3) in "
+          f"{t64:.1f} s (float64) / {t32:.1f} s (float32) vs {t_pub:.1f} s for {budget} iterations of the "
+          f"published iteration here (~40 s quoted for the C++ solver, 2-core CPU); "
+          f"peak RSS {peak_rss_mb():.0f} MB")  # fmt: skip
+    w_c = np.asarray(results[2][1])
     support = (w_c > 1e-3).sum(0).mean()
     print(f"mean support of a converged weight: {support:.0f} of {len(tv)} vertices (w > 1e-3)")
 
