@@ -46,6 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._progress import report_progress
+
 # rho = RHO_SCALE * mean(g) / mean(||X_0||): dimensionless, calibrated on Spot embeddings of
 # 2.7k-3.6k vertices (the best fixed rho was within a factor 1.5 of it on every mesh tried)
 RHO_SCALE = 0.055
@@ -280,7 +282,7 @@ def _check(problem: TVProblem, theta, j, old, new, z, grad, rho):
     return energy, lower, gap, box, primal, dual
 
 
-def _run(problem: TVProblem, theta, state0, config: ADMMConfig):
+def _run(problem: TVProblem, theta, state0, config: ADMMConfig, progress: bool = False):
     dtype = state0[1].dtype
     j = _offset(problem, theta[0])
     z0, grad0 = _y_step(problem, theta[0], j, state0)
@@ -303,6 +305,8 @@ def _run(problem: TVProblem, theta, state0, config: ADMMConfig):
         state, z, grad = jax.lax.fori_loop(0, config.check_every - 1, inner, (state, z0, grad0))
         new_state, z_new, grad_new = _step(problem, theta, j, state, rho, config)
         measures = _check(problem, theta, j, state, new_state, z_new, grad_new, rho)
+        if progress:
+            jax.debug.callback(report_progress, it + config.check_every, measures[2], measures[3])
         return new_state, z_new, grad_new, it + config.check_every, measures
 
     def done(measures):
@@ -338,23 +342,23 @@ def initial_state(problem: TVProblem, theta, z_init: Array):
     return (grad, z_init, jnp.zeros_like(grad), jnp.zeros_like(z_init))
 
 
-def _forward(theta, problem, z_init, config):
-    state, z, rho, report = _run(problem, theta, initial_state(problem, theta, z_init), config)
+def _forward(theta, problem, z_init, config, progress):
+    state, z, rho, report = _run(problem, theta, initial_state(problem, theta, z_init), config, progress)
     return (z, report), (state, rho)
 
 
 @eqx.filter_custom_vjp
-def _solve(theta, problem: TVProblem, z_init: Array, config: ADMMConfig):
-    return _forward(theta, problem, z_init, config)[0]
+def _solve(theta, problem: TVProblem, z_init: Array, config: ADMMConfig, progress: bool):
+    return _forward(theta, problem, z_init, config, progress)[0]
 
 
 @_solve.def_fwd
-def _solve_fwd(perturbed, theta, problem, z_init, config):
-    return _forward(theta, problem, z_init, config)
+def _solve_fwd(perturbed, theta, problem, z_init, config, progress):
+    return _forward(theta, problem, z_init, config, progress)
 
 
 @_solve.def_bwd
-def _solve_bwd(residuals, grad_obj, perturbed, theta, problem, z_init, config):
+def _solve_bwd(residuals, grad_obj, perturbed, theta, problem, z_init, config, progress):
     state, rho = residuals
     z_bar = grad_obj[0]
     if z_bar is None:
@@ -391,13 +395,16 @@ def solve_tv(
     weights: Float[Array, "m c"],
     z_init: Float[Array, "f c"],
     config: ADMMConfig,
+    progress: bool = False,
 ) -> tuple[Float[Array, "f c"], ADMMReport]:
     """Run the ADMM from `z_init`; coordinates of the free vertices and an `ADMMReport`.
+
+    With `progress`, every convergence check reports to `cagejax._progress.report_progress`.
 
     Differentiable (implicit function theorem at the ADMM fixed point) with respect to
     `boundary_values` and the locality `weights`; `z_init` and the problem get no gradient.
     """
-    return _solve((boundary_values, weights), problem, jax.lax.stop_gradient(z_init), config)
+    return _solve((boundary_values, weights), problem, jax.lax.stop_gradient(z_init), config, bool(progress))
 
 
 __all__: list[Any] = ["ADMMConfig", "ADMMReport", "TVProblem", "host_solver", "initial_state", "solve_tv"]

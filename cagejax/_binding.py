@@ -6,7 +6,6 @@ import functools
 import hashlib
 import json
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +16,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._cage import Cage, CageError
+from ._progress import progress_bar
 from ._registry import Method, get_method
 
 BINDING_FORMAT = "cagejax-binding"
@@ -199,16 +199,6 @@ def _jitted_compute(name: str, option_items: tuple):
     return jax.jit(functools.partial(method.compute, **dict(option_items)))
 
 
-def _progress(total: int, enabled: bool | None, desc: str):
-    if enabled is None:
-        enabled = total >= 4 and sys.stderr.isatty()
-    if not enabled:
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, desc=desc, unit="pt", unit_scale=True)
-
-
 def _bind_pointwise(method: Method, points, cage: Cage, options, chunk_size: int, progress):
     key = _hashable(options)
     compute = (
@@ -219,7 +209,7 @@ def _bind_pointwise(method: Method, points, cage: Cage, options, chunk_size: int
     n = points.shape[0]
     if n <= chunk_size:
         return dict(compute(points, cage))
-    bar = _progress(n, progress, f"bind {method.name}")
+    bar = progress_bar(n, progress, f"bind {method.name}", unit="pt")
     result: dict[str, np.ndarray] = {}
     for start in range(0, n, chunk_size):
         chunk = points[start : start + chunk_size]
@@ -260,7 +250,8 @@ def bind(
       that of the computation.
     - `chunk_size`: pointwise methods bind this many points per compiled call (host loop with a
       progress bar, memory bounded by the chunk).
-    - `progress`: show a progress bar (`None`: when binding many chunks on a terminal).
+    - `progress`: show a progress bar (`None`: on a terminal, when the work is long): over the
+      chunks of a pointwise method, or the solver's own (e.g. LBC iterations, BBW handles).
     - `**options`: method options (see `cagejax.methods()[method].options`).
 
     **Returns:** a `Binding`; `binding.deform(deformed_cage_vertices)` poses the points.
@@ -284,7 +275,8 @@ def bind(
     if m.validate is not None and not traced:
         m.validate(checked, cage, **options)
     if traced or not m.properties.pointwise:
-        out = dict(m.compute(jnp.asarray(checked), cage, **options))
+        extra_args = {"progress": progress} if m.progress and not traced else {}
+        out = dict(m.compute(jnp.asarray(checked), cage, **options, **extra_args))
     else:
         if not jnp.issubdtype(checked.dtype, jnp.floating):
             checked = checked.astype(np.asarray(cage.vertices).dtype)

@@ -19,6 +19,7 @@ import scipy.sparse as sp
 import scipy.linalg as sla
 import scipy.sparse.linalg as spla
 
+from ._progress import progress_bar
 from .embedding import lu_solve_columns
 
 
@@ -135,8 +136,9 @@ class BoxQP:
             self._lu_ff = _factor(self.Q_ff)
         return lu_solve_columns(self._lu_ff, -np.asarray(self.Q_fb @ g))
 
-    def solve(self, g):
-        """Weights `(m, k)` and the inactive (free, off-bound) mask `(m, k)`."""
+    def solve(self, g, progress: bool | None = False):
+        """Weights `(m, k)` and the inactive (free, off-bound) mask `(m, k)`; `progress`: a bar
+        over the columns (`None`: on a terminal)."""
         g = np.asarray(g, dtype=np.float64)
         k = g.shape[1]
         w = np.zeros((self.m, k))
@@ -151,6 +153,7 @@ class BoxQP:
         q_all = np.asarray(self.Q_fb @ g)
         x0 = -(dense.Z @ q_all) if use_dense else self.unconstrained(g)
         self.iterations = []
+        bar = progress_bar(k, progress, "box QP", unit="column")
         for j in range(k):
             x, act, it, viol = box_qp_column(self.Q_ff, q_all[:, j], self.lo, self.hi, x0[:, j],
                                              max_iter=self.max_iter, dense=dense)  # fmt: skip
@@ -162,6 +165,10 @@ class BoxQP:
             self.iterations.append(it)
             w[self.f, j] = np.clip(x, self.lo, self.hi)  # round-off of the inactive solve
             inactive[self.f, j] = act
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
         return w, inactive
 
     def adjoint(self, r, inactive):
@@ -181,14 +188,14 @@ class BoxQP:
         return out
 
 
-def box_qp_solve(problem: BoxQP, boundary_values):
+def box_qp_solve(problem: BoxQP, boundary_values, progress: bool | None = False):
     """JAX-facing solve of `problem` for `boundary_values (b, k)` -> `w (m, k)`, with a custom VJP
-    (see `BoxQP.adjoint`); works under `jit` (host callbacks)."""
+    (see `BoxQP.adjoint`); works under `jit` (host callbacks; `progress` only in plain calls)."""
     g = jnp.asarray(boundary_values)
     dtype = g.dtype
     k = g.shape[1]
     if not isinstance(g, jax.core.Tracer):  # plain call: no callback, no tracing
-        return jnp.asarray(np.asarray(problem.solve(np.asarray(g))[0], dtype=dtype))
+        return jnp.asarray(np.asarray(problem.solve(np.asarray(g), progress)[0], dtype=dtype))
 
     def host_solve(x):
         w, inactive = problem.solve(x)

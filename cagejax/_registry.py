@@ -53,6 +53,8 @@ class Method:
     - `validate(points, cage, **options)`: optional host-side check run by `bind` on concrete
       inputs before the (jitted) `compute`; raises `ValueError` for input the method rejects
       (e.g. non-planar faces), which a traced `compute` cannot inspect.
+    - `progress`: `compute` of a global method takes a `progress` keyword (`bool | None`) and
+      shows its own progress bar; `bind(progress=...)` passes it on.
     """
 
     name: str
@@ -63,6 +65,7 @@ class Method:
     pose: Callable[..., Any] | None = None
     options: Mapping[str, Any] = field(default_factory=dict)
     validate: Callable[..., None] | None = None
+    progress: bool = False
 
     def describe(self) -> dict[str, Any]:
         """Name, summary, reference, options and properties as plain data."""

@@ -92,6 +92,17 @@ def test_rows_normalized_and_lbs_rest_pose():
     assert np.all(np.isfinite(g))
 
 
+def test_progress_bar_over_handles(capsys):
+    c = cage("l_prism")
+    x = random_inside_l(np.random.default_rng(1), 5)
+    binding = cj.bind(x, c, method="bbw", embedding=tet_mesh("l_prism"), progress=True)
+    err = capsys.readouterr().err
+    assert "box QP" in err and f"{c.n_vertices}/{c.n_vertices}" in err
+    quiet = cj.bind(x, c, method="bbw", embedding=tet_mesh("l_prism"), progress=False)
+    assert "box QP" not in capsys.readouterr().err
+    np.testing.assert_array_equal(binding.weights, quiet.weights)
+
+
 def test_point_handles():
     c = cage("cube")
     handle = np.array([[0.1, 0.2, -0.1]])

@@ -423,3 +423,17 @@ def test_spot_size():
     pts = np.asarray(mesh.vertices)[::50]
     binding = cj.bind(pts, cage, method="lbc", embedding=(v, t), max_iter=6000)
     np.testing.assert_allclose(np.asarray(binding.weights) @ np.asarray(cage.vertices), pts, atol=1e-8)
+
+
+def test_progress_bar(capsys):
+    import cagejax as cj
+
+    cage, v, t, bi, bv = _mesh("l_prism")
+    pts = np.full((3, 3), 0.5)
+    quiet = cj.bind(pts, cage, method="lbc", embedding=(v, t), progress=False)
+    assert "LBC ADMM" not in capsys.readouterr().err
+    shown = cj.bind(pts, cage, method="lbc", embedding=(v, t), progress=True)
+    err = capsys.readouterr().err
+    iterations = int(shown.extra["lbc_iterations"])
+    assert "LBC ADMM" in err and "gap" in err and f"{iterations}/{iterations}" in err
+    np.testing.assert_array_equal(shown.weights, quiet.weights)

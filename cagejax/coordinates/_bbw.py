@@ -35,12 +35,13 @@ def bbw_problem(tet_vertices, tets, boundary_indices, *, max_iter: int = 100) ->
     return BoxQP(bilaplacian(tet_vertices, tets), boundary_indices, 0.0, 1.0, max_iter=max_iter)
 
 
-def bbw_mesh_weights(tet_vertices, tets, boundary_indices, boundary_values, *, max_iter: int = 100):
+def bbw_mesh_weights(tet_vertices, tets, boundary_indices, boundary_values, *, max_iter: int = 100,
+                     progress: bool | None = False):
     """Bounded biharmonic weights `(m, k)` at the mesh vertices (not normalized), like
     `igl.bbw(V, T, b, bc)`. Differentiable in `boundary_values` by implicit differentiation of
     the KKT conditions with the active set frozen."""
     problem = bbw_problem(tet_vertices, tets, boundary_indices, max_iter=max_iter)
-    return box_qp_solve(problem, boundary_values)
+    return box_qp_solve(problem, boundary_values, progress)
 
 
 def bbw(
@@ -54,6 +55,7 @@ def bbw(
     outside: str = "error",
     normalize: bool = True,
     max_iter: int = 100,
+    progress: bool | None = False,
     return_embedding: bool = False,
 ):
     """Bounded biharmonic weights of `points` (Jacobson et al. 2011; FORMULAS.md §9).
@@ -71,12 +73,13 @@ def bbw(
     - `normalize`: divide each row by its sum (CageModeler does; libigl's `bbw` does not), so
       that LBS posing reproduces the rest pose exactly.
     - `max_iter`: active-set steps per handle (libigl's default is 100).
+    - `progress`: a progress bar over the handles' QPs (`None`: on a terminal).
 
     **Returns:** `(n, c + h)` weights in `[0, 1]`, Lagrange at the cage vertices.
     """
     V, T, bi, bv = emb.prepare_embedding(cage, embedding, handles=handles, edge_length_fac=edge_length_fac,
                                          max_volume=max_volume)  # fmt: skip
-    Wm = bbw_mesh_weights(V, T, bi, bv, max_iter=max_iter)
+    Wm = bbw_mesh_weights(V, T, bi, bv, max_iter=max_iter, progress=progress)
     if normalize:
         Wm = Wm / jnp.sum(Wm, axis=1, keepdims=True)
     W = emb.interpolate(np.asarray(points), V, T, Wm, outside=outside)
@@ -111,10 +114,10 @@ def bbw_pose(binding, deformed_vertices, deformed_handles=None) -> Float[Array, 
 
 
 def _compute(points, cage, *, embedding=None, handles=None, edge_length_fac=0.05, max_volume=None,
-             outside="error", normalize=True, max_iter=100):  # fmt: skip
+             outside="error", normalize=True, max_iter=100, progress=False):  # fmt: skip
     W, (V, T, Wm) = bbw(points, cage, embedding=embedding, handles=handles, edge_length_fac=edge_length_fac,
                         max_volume=max_volume, outside=outside, normalize=normalize, max_iter=max_iter,
-                        return_embedding=True)  # fmt: skip
+                        progress=progress, return_embedding=True)  # fmt: skip
     out = {"weights": W, "tet_vertices": jnp.asarray(V), "tets": jnp.asarray(T, dtype=jnp.int32), "mesh_weights": Wm}
     if handles is not None:
         H = jnp.asarray(np.asarray(handles, dtype=np.float64).reshape(-1, 3))
@@ -141,6 +144,7 @@ register(
             differentiable=False,
         ),
         compute=_compute,
+        progress=True,
         pose=bbw_pose,
         options={"embedding": None, "handles": None, "edge_length_fac": 0.05, "max_volume": None,
                  "outside": "error", "normalize": True, "max_iter": 100},  # fmt: skip

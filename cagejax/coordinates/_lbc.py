@@ -30,6 +30,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._admm import ADMMConfig, ADMMReport, TVProblem, host_solver, solve_tv
 from .._cage import Cage
+from .._progress import solver_progress
 from .._registry import Method, MethodProperties, register
 
 LBCConfig = ADMMConfig
@@ -376,11 +377,13 @@ def solve_lbc(
     boundary_values: Float[ArrayLike, "b c"] | None = None,
     locality: Float[ArrayLike, "m c"] | None = None,
     config: ADMMConfig = ADMMConfig(),
+    progress: bool | None = False,
 ) -> tuple[Float[Array, "n c"], ADMMReport]:
     """LBC weights at every tet vertex by ADMM (Zhang et al. 2014, Sec. 4).
 
     **Arguments:** an `LBCSetup` from `prepare_lbc`; optionally other `boundary_values (b, c)`
-    and `locality (m, c)` weights than the setup's; an `LBCConfig` (= `ADMMConfig`).
+    and `locality (m, c)` weights than the setup's; an `LBCConfig` (= `ADMMConfig`);
+    `progress`: a progress bar of the iterations and the certified gap (`None`: on a terminal).
 
     **Returns:** `(weights (n, c), report)`. Rows sum to 1 and reproduce the mesh vertices to
     rounding (the affine constraints are eliminated); `0 <= w <= 1` holds to the solver
@@ -395,8 +398,15 @@ def solve_lbc(
     zb = setup.boundary_values if boundary_values is None else jnp.asarray(boundary_values, dtype)
     g = setup.locality if locality is None else jnp.asarray(locality, dtype)
     # tolerances and penalties as arrays, so that changing them does not recompile
+    max_iter = config.max_iter
     config = jax.tree_util.tree_map(_as_array(dtype), config)
-    return _solve_lbc(setup, zb, g, config)
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((setup, zb, g, config)))
+    bar_total = int(max_iter) if isinstance(max_iter, int) else 0
+    with solver_progress(bar_total, False if traced else progress, "LBC ADMM") as bar:
+        out = _solve_lbc(setup, zb, g, config, bar.bar is not None)
+        if bar.bar is not None:
+            jax.block_until_ready(out)  # the callbacks run before the bar closes
+        return out
 
 
 def _as_array(dtype):
@@ -411,8 +421,8 @@ def _as_array(dtype):
 
 
 @eqx.filter_jit
-def _solve_lbc(setup: LBCSetup, zb, g, config: ADMMConfig):
-    z, report = solve_tv(setup.problem, zb, g, setup.z_init, config)
+def _solve_lbc(setup: LBCSetup, zb, g, config: ADMMConfig, progress: bool):
+    z, report = solve_tv(setup.problem, zb, g, setup.z_init, config, progress)
     return setup.assemble(z, zb), report
 
 
@@ -452,6 +462,7 @@ def lbc(
     config: ADMMConfig | None = None,
     linear_solver: str = "auto",
     solve_dtype: str | None = "float32",
+    progress: bool | None = False,
     return_report: bool = False,
 ) -> Float[Array, "n c"] | tuple[Float[Array, "n c"], ADMMReport]:
     """Local barycentric coordinates of `points` (Zhang et al., SIGGRAPH Asia 2014).
@@ -475,6 +486,7 @@ def lbc(
       1e-4), `"float64"`, or `None` for the points' dtype. A float32 solve is returned in the
       points' dtype with its rows projected back onto the affine constraints, so partition of
       unity and reproduction hold to the output precision.
+    - `progress`: show the ADMM's progress (`None`: on a terminal).
     - `return_report`: also return the `ADMMReport` (of the solve, before that projection).
 
     **Returns:** `(n, c)` weights (and the report). Non-negative (to `box_atol`), local,
@@ -506,7 +518,7 @@ def lbc(
         tet_vertices, tets, np.asarray(cage.vertices), bidx, bval, scheme=scheme,
         linear_solver=linear_solver, dtype=work,
     )  # fmt: skip
-    weights, report = solve_lbc(setup, config=config)
+    weights, report = solve_lbc(setup, config=config, progress=progress)
     if jnp.finfo(work).bits < jnp.finfo(dtype).bits:
         weights = jnp.asarray(
             affine_projection(np.asarray(weights), tet_vertices, np.asarray(cage.vertices), bidx, bval), dtype
@@ -525,10 +537,11 @@ def lbc(
 
 
 def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1.7, gap_rtol=1e-3,
-             box_atol=1e-4, max_iter=10000, check_every=10, linear_solver="auto", solve_dtype="float32"):  # fmt: skip
+             box_atol=1e-4, max_iter=10000, check_every=10, linear_solver="auto", solve_dtype="float32", progress=False):  # fmt: skip
     config = _config_from_options(rho, alpha, gap_rtol, box_atol, max_iter, check_every)
     weights, report = lbc(points, cage, embedding=embedding, scheme=scheme, config=config,
-                          linear_solver=linear_solver, solve_dtype=solve_dtype, return_report=True)  # fmt: skip
+                          linear_solver=linear_solver, solve_dtype=solve_dtype, progress=progress,
+                          return_report=True)  # fmt: skip
     extra: dict[str, Any] = {
         "lbc_iterations": report.iterations,
         "lbc_gap": report.gap,
@@ -558,6 +571,7 @@ register(
             differentiable=False,
         ),
         compute=_compute,
+        progress=True,
         options={
             "embedding": None,
             "scheme": "square",
