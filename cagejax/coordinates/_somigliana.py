@@ -24,7 +24,16 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
-from .._numerics import bbox_diagonal, default_rel_eps, floating_dtype, safe_sqrt, vcross, vdot, vsub
+from .._numerics import (
+    bbox_diagonal,
+    default_rel_eps,
+    floating_dtype,
+    safe_div,
+    safe_sqrt,
+    vcross,
+    vdot,
+    vsub,
+)
 from .._registry import Method, MethodProperties, register
 from ._green import boundary_sigma, face_set, green_face_terms, lipman_stretch, unit_normals
 
@@ -38,60 +47,180 @@ def check_nu(nu) -> float:
     return nu
 
 
-def _gradients(y, faces, g):
-    """Closed-form ``grad psibar_t`` and ``grad psi_t^k`` at ``y``, stacked ``(4, 3, t)``.
+def _inv(x):
+    """``1 / x`` with 0 (value and derivative) where ``x == 0``."""
+    return safe_div(jnp.ones_like(x), x)
 
-    ``grad psibar = -(4 pi h psi n + sum_e m_e (s r |_e + a_e^2 Lambda_e) / 2) / (8 pi)`` and
-    ``grad psi^k = phi^k n + psi g_k - sum_e m_e int_e Gamma_k / r / (4 pi)`` (divergence theorem
-    in the face plane; ``m_e`` the outward in-plane edge normals, ``a_e`` the distance to the
-    edge line, ``int_e 1/r = Lambda_e``, ``int_e s/r = r |_e``)."""
+
+def _edge_q(e, d, v):
+    """``q_v = |e_{v+1}| |e_{v+2}| + e_{v+1} . e_{v+2} >= 0`` without cancellation (as in
+    `edge_log_terms`): 0 on the closed edge segment."""
+    a, b = e[(v + 1) % 3], e[(v + 2) % 3]
+    ab = vdot(a, b)
+    dd = d[(v + 1) % 3] * d[(v + 2) % 3]
+    jv = vcross(b, a)
+    return jnp.where(ab < 0, safe_div(vdot(jv, jv), dd - ab), dd + ab)
+
+
+def _outer(p, q):
+    """SoA outer product ``p q^T`` as a 3x3 nested tuple."""
+    return tuple(tuple(p[i] * q[j] for j in range(3)) for i in range(3))
+
+
+def _madd(*terms):
+    """Sum of 3x3 nested-tuple matrices."""
+    return tuple(tuple(sum(t[i][j] for t in terms) for j in range(3)) for i in range(3))
+
+
+def _scale(c, v):
+    return tuple(c * x for x in v)
+
+
+def _vadd(*vs):
+    return tuple(sum(v[j] for v in vs) for j in range(3))
+
+
+def _face_derivatives(y, faces, g):
+    """Closed-form first and second derivatives of ``psibar_t`` and ``psi_t^k`` at ``y``.
+
+    Returns SoA values ``(grads, hessians, extras)``: ``grads[0] = grad psibar``,
+    ``grads[1 + k] = grad psi^k`` (3-tuples of ``(t,)`` arrays); ``hessians`` the same order,
+    3x3 nested tuples with ``H[j][l] = d_l grad_j``; ``extras = (phi_t, psi, h)`` (raw solid angle).
+
+    Gradients (divergence theorem in the face plane, ``m_e`` the outward in-plane edge normals,
+    ``u_e`` the edge directions, ``a_e`` the offset from ``y`` to the edge start and
+    ``a_e^perp`` its part normal to the edge, ``s`` the coordinate along the edge):
+
+        grad psibar = -(4 pi h psi n + sum_e m_e int_e r) / (8 pi)
+        grad psi^k  = phi^k n + psi g_k - sum_e m_e int_e Gamma_k / r / (4 pi)
+
+    with ``int_e r = (s r |_e + |a^perp|^2 Lambda_e) / 2``, ``int_e 1/r = Lambda_e`` and
+    ``int_e s/r = r |_e``. Their derivatives are again closed forms:
+
+        grad int_e r   = -(a^perp Lambda_e + u_e r |_e)
+        grad Lambda_e  = l_e (a / |a| + b / |b|) / q_e,   q_e = |a| |b| + a . b
+        grad psi       = sigma n - sum_e m_e Lambda_e / (4 pi)
+        grad sigma     = -sum_e J_e (|a| + |b|) / (4 pi |a| |b| q_e)   (solid angle, Biot-Savart)
+        grad phi^k     = (-(n . J_k) grad sigma + sum_e ((n x d_e) . J_k) grad C_e + P x d_k) / (2 A)
+
+    (``a, b`` the offsets to the two ends of edge ``e``, ``J_e = b x a``, ``P``, ``C_e`` the
+    Green-coordinate terms of §5.1). Every reciprocal is guarded, so points on the lines of the
+    edges and on the vertices give finite values.
+    """
     e = tuple(vsub(p, y) for p in faces.corners)
-    _, phi_t, psi, h, logs, d, _ = green_face_terms(e, faces)
+    sigma, phi_t, psi, h, logs, d, _ = green_face_terms(e, faces)
     n = faces.normal
-    w = [0.0, 0.0, 0.0]
-    edge_k = [[0.0, 0.0, 0.0] for _ in range(3)]  # sum_e m_e int_e Gamma_k / r, per k
+    inv_d = [_inv(dv) for dv in d]
+    w = (0.0, 0.0, 0.0)  # sum_e m_e int_e r
+    w_grad = []  # m_e (x) grad int_e r
+    grad_sigma = (0.0, 0.0, 0.0)
+    grad_c = []  # grad C_e = grad Lambda_e / (4 pi l_e)
+    edge_k = [(0.0, 0.0, 0.0) for _ in range(3)]  # sum_e m_e int_e Gamma_k / r
+    edge_k_grad = [[] for _ in range(3)]  # m_e (x) grad int_e Gamma_k / r
+    m_lam = (0.0, 0.0, 0.0)  # sum_e m_e Lambda_e
     for v in range(3):
-        lam, _, jj = logs[v]
+        lam, jv, jj = logs[v]
         ll = faces.edge_len[v]
-        a, b = e[(v + 1) % 3], e[(v + 2) % 3]
+        ia, ib = (v + 1) % 3, (v + 2) % 3
+        a, b = e[ia], e[ib]
         u = tuple(-c / ll for c in faces.edge[v])  # from t_{v+1} to t_{v+2}
         m = tuple(c / ll for c in faces.n_cross_edge[v])  # outward in-plane edge normal
         s0, s1 = vdot(u, a), vdot(u, b)
-        r0, r1 = d[(v + 1) % 3], d[(v + 2) % 3]
+        r0, r1 = d[ia], d[ib]
+        dr = r1 - r0
+        inv_q = _inv(_edge_q(e, d, v))
         edge_int = 0.5 * (s1 * r1 - s0 * r0 + (jj / (ll * ll)) * lam)
-        w = [w[j] + m[j] * edge_int for j in range(3)]
-        ints = {(v + 1) % 3: (s1 * lam - (r1 - r0)) / ll, (v + 2) % 3: ((r1 - r0) - s0 * lam) / ll}
-        for k, val in ints.items():
-            edge_k[k] = [edge_k[k][j] + m[j] * val for j in range(3)]
-    out = [jnp.stack([-(_FOUR_PI * h * psi * n[j] + w[j]) / (2.0 * _FOUR_PI) for j in range(3)])]
+        w = _vadd(w, _scale(edge_int, m))
+        a_perp = tuple(a[j] - s0 * u[j] for j in range(3))
+        w_grad.append(_outer(m, tuple(-(a_perp[j] * lam + u[j] * dr) for j in range(3))))
+        unit_sum = tuple(a[j] * inv_d[ia] + b[j] * inv_d[ib] for j in range(3))  # a/|a| + b/|b|
+        grad_lam = _scale(ll * inv_q, unit_sum)
+        grad_dr = tuple(a[j] * inv_d[ia] - b[j] * inv_d[ib] for j in range(3))
+        grad_c.append(_scale(inv_q / _FOUR_PI, unit_sum))
+        bs = (r0 + r1) * inv_d[ia] * inv_d[ib] * inv_q / _FOUR_PI
+        grad_sigma = _vadd(grad_sigma, _scale(-bs, jv))
+        m_lam = _vadd(m_lam, _scale(lam, m))
+        ints = {ia: (s1 * lam - dr) / ll, ib: (dr - s0 * lam) / ll}
+        grads = {
+            ia: tuple((-u[j] * lam + s1 * grad_lam[j] - grad_dr[j]) / ll for j in range(3)),
+            ib: tuple((u[j] * lam - s0 * grad_lam[j] + grad_dr[j]) / ll for j in range(3)),
+        }
+        for k in (ia, ib):
+            edge_k[k] = _vadd(edge_k[k], _scale(ints[k], m))
+            edge_k_grad[k].append(_outer(m, grads[k]))
+
+    grad_psi = tuple(sigma * n[j] - m_lam[j] / _FOUR_PI for j in range(3))
+    coef = [lam / (_FOUR_PI * faces.edge_len[v]) for v, (lam, _, _) in enumerate(logs)]
+    p = tuple(-sigma * n[j] + sum(coef[v] * faces.n_cross_edge[v][j] for v in range(3)) for j in range(3))
+    inv_area2 = 1.0 / faces.area2
+
+    grads = [tuple(-(_FOUR_PI * h * psi * n[j] + w[j]) / (2.0 * _FOUR_PI) for j in range(3))]
+    nn = _outer(n, n)
+    n_gpsi = _outer(n, grad_psi)
+    c8 = -1.0 / (2.0 * _FOUR_PI)
+    hess = [
+        tuple(
+            tuple(c8 * (-_FOUR_PI * psi * nn[i][j] + _FOUR_PI * h * n_gpsi[i][j] + sum(t[i][j] for t in w_grad))
+                  for j in range(3))
+            for i in range(3)
+        )
+    ]  # fmt: skip
     for k in range(3):
-        out.append(jnp.stack([phi_t[k] * n[j] + psi * g[k][j] - edge_k[k][j] / _FOUR_PI for j in range(3)]))
-    return jnp.stack(out)
+        jk = logs[k][1]
+        grads.append(tuple(phi_t[k] * n[j] + psi * g[k][j] - edge_k[k][j] / _FOUR_PI for j in range(3)))
+        pxd = vcross(p, faces.edge[k])
+        nj = vdot(n, jk)
+        cj = [vdot(faces.n_cross_edge[v], jk) for v in range(3)]
+        grad_phi = tuple(
+            (-nj * grad_sigma[j] + sum(cj[v] * grad_c[v][j] for v in range(3)) + pxd[j]) * inv_area2
+            for j in range(3)
+        )
+        n_gphi = _outer(n, grad_phi)
+        g_gpsi = _outer(g[k], grad_psi)
+        hess.append(
+            tuple(
+                tuple(n_gphi[i][j] + g_gpsi[i][j] - sum(t[i][j] for t in edge_k_grad[k]) / _FOUR_PI for j in range(3))
+                for i in range(3)
+            )
+        )  # fmt: skip
+    return grads, hess, (phi_t, psi, h)
+
+
+def _gradients(y, faces, g):
+    """Closed-form ``grad psibar_t`` and ``grad psi_t^k`` at ``y``, stacked ``(4, 3, t)``."""
+    grads, _, _ = _face_derivatives(y, faces, g)
+    return jnp.stack([jnp.stack(gr) for gr in grads])
+
+
+def _hessians(y, faces, g):
+    """Closed-form Hessians of ``psibar_t`` and ``psi_t^k`` at ``y``, ``(4, 3, t, 3)`` (the layout
+    of ``jax.jacfwd(_gradients)``)."""
+    _, hess, _ = _face_derivatives(y, faces, g)
+    return jnp.stack([jnp.stack([jnp.stack(row, axis=-1) for row in hm]) for hm in hess])
 
 
 def _sc_point(x, faces, g, normal, incidence, diag, rel_eps, nu):
-    def with_value(y):
-        grad = _gradients(y, faces, g)
-        return grad, grad
-
-    hess, grad = jax.jacfwd(with_value, has_aux=True)(x)  # (4, 3, t, 3), (4, 3, t)
-    hess = jnp.moveaxis(hess, 2, 1)  # (4, t, 3, 3)
-    grad = jnp.moveaxis(grad, 2, 1)  # (4, t, 3)
+    grads, hess, (_, _, h) = _face_derivatives(x, faces, g)
     e = tuple(vsub(p, x) for p in faces.corners)
     sigma, _ = boundary_sigma(e, faces, diag, rel_eps)
-    _, phi_t, psi, h, _, _, _ = green_face_terms(e, faces, sigma_override=sigma)
-    dtype = psi.dtype
-    eye = jnp.eye(3, dtype=dtype)
+    _, phi_t, psi, _, _, _, _ = green_face_terms(e, faces, sigma_override=sigma)
+    n = faces.normal
     c1 = (1.0 - 2.0 * nu) / (2.0 * (1.0 - nu))
     c2 = 1.0 / (2.0 * (1.0 - nu))
-    k_mat = psi[:, None, None] * eye[None] - c2 * hess[0]
-    t_blocks = []
+    # 3x3 blocks as 9 SoA components (row-major), faces on the minor axis
+    k_comp = [(psi if i == j else 0.0) - c2 * hess[0][i][j] for i in range(3) for j in range(3)]
+    t_comp = []
     for k in range(3):
-        gk = grad[k + 1]  # (t, 3)
-        skew = normal[:, :, None] * gk[:, None, :] - gk[:, :, None] * normal[:, None, :]
-        tk = phi_t[k][:, None, None] * eye[None] + c1 * skew + c2 * h[:, None, None] * hess[k + 1]
-        t_blocks.append(tk.reshape(-1, 9))
-    t_vertex = (incidence.T @ jnp.concatenate(t_blocks)).reshape(-1, 3, 3)
+        gk = grads[k + 1]
+        t_comp.append([
+            (phi_t[k] if i == j else 0.0) + c1 * (n[i] * gk[j] - gk[i] * n[j]) + c2 * h * hess[k + 1][i][j]
+            for i in range(3) for j in range(3)
+        ])  # fmt: skip
+    k_comp = jax.lax.optimization_barrier(k_comp)
+    t_comp = jax.lax.optimization_barrier(t_comp)
+    k_mat = jnp.stack(k_comp, axis=-1).reshape(-1, 3, 3)
+    blocks = jnp.stack([jnp.concatenate([t_comp[k][c] for k in range(3)]) for c in range(9)])  # (9, 3t)
+    t_vertex = (blocks @ incidence).T.reshape(-1, 3, 3)
     phi = jnp.concatenate(phi_t) @ incidence
     return phi, t_vertex, k_mat
 
