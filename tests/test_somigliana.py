@@ -2,12 +2,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_inside_l
+from conftest import random_inside_box, random_inside_l
 from jax.test_util import check_grads
 
 import cagejax as cj
+from cagejax import shapes
+from cagejax._numerics import vcross
 from cagejax.coordinates import somigliana, somigliana_deform
-from cagejax.coordinates._green import unit_normals
+from cagejax.coordinates._green import face_set, unit_normals
+from cagejax.coordinates._somigliana import _gradients, _hessians
 
 # FORMULAS.md §13 (cube [-1, 1]^3, x = (0.2, -0.1, 0.4), nu = 0.3, mu = 1)
 T0_REF = [[0.125055508512, 0.018097448912, 0.044807037151], [0.024969688273, 0.118409640097, 0.036322011384],
@@ -173,3 +176,56 @@ def test_finite_on_and_near_the_cage(cube_coords):
     # on a face the coordinates are the limits from inside
     np.testing.assert_allclose(t_vertex[0], t_vertex[1], atol=1e-6)
     np.testing.assert_allclose(k_face[0], k_face[1], atol=1e-6)
+
+
+def _face_data(cage):
+    v = jnp.asarray(cage.vertices, jnp.float64)
+    faces = face_set(v, jnp.asarray(cage.all_triangles, jnp.int32))
+    area_sq = faces.area2 * faces.area2
+    g = [tuple(c / area_sq for c in vcross(faces.edge[k], faces.normal2)) for k in range(3)]
+    return faces, g
+
+
+@pytest.mark.parametrize("name", ["cube", "icosphere", "spot"])
+def test_closed_form_hessians_match_autodiff(name):
+    """The closed-form Hessians equal the forward-mode derivatives of the closed-form gradients
+    (which the quadrature test validates), inside and outside the cage."""
+    cage = {"cube": shapes.cube, "icosphere": shapes.icosphere, "spot": lambda: shapes.spot()[1]}[name]()
+    faces, g = _face_data(cage)
+    v = np.asarray(cage.vertices)
+    lo, hi = v.min(0), v.max(0)
+    x = lo + (hi - lo) * (1.6 * np.random.default_rng(4).random((16, 3)) - 0.3)  # ~half outside
+    if name == "cube":
+        x[0] = [0.2, -0.1, 0.4]
+    ref = jax.jit(jax.vmap(jax.jacfwd(lambda y: _gradients(y, faces, g))))(x)
+    hess = jax.jit(jax.vmap(lambda y: _hessians(y, faces, g)))(x)
+    ref, hess = np.asarray(ref), np.asarray(hess)
+    assert np.all(np.isfinite(hess))
+    for i in range(4):  # H(psibar), H(psi^0), H(psi^1), H(psi^2), each (n, 3, t, 3)
+        # both round off alike (~1e-12 absolute on far faces, checked against quadrature)
+        scale = np.abs(ref[:, i]).max()
+        np.testing.assert_allclose(hess[:, i], ref[:, i], rtol=0, atol=1e-10 * scale)
+    sym = np.moveaxis(hess, 3, 2)  # (n, 4, t, 3, 3): Hessians are symmetric
+    np.testing.assert_allclose(sym, np.swapaxes(sym, -1, -2), rtol=0, atol=1e-10 * np.abs(sym).max())
+
+
+def test_bind_gradients_wrt_points(cube):
+    """Binding is differentiable in the query points (reverse mode through the closed-form
+    Hessians), with finite gradients on faces, edges and vertices."""
+    rng = np.random.default_rng(5)
+    wt = rng.normal(size=(cube.n_vertices, 3, 3))
+    wk = rng.normal(size=(cube.triangles.shape[0], 3, 3))
+
+    def loss(x):
+        t_vertex, k_face = somigliana(x, cube.vertices, cube.triangles, nu=NU)
+        return jnp.einsum("ncab,cab->", t_vertex, wt) + jnp.einsum("ntab,tab->", k_face, wk)
+
+    inside = CUBE_POINTS.copy()
+    inside[1:] = random_inside_box(rng, [-1, -1, -1], [1, 1, 1], len(CUBE_POINTS) - 1, margin=0.1)
+    # one compile each (check_grads would compile more): reverse mode against central differences
+    grad, value = jax.jit(jax.grad(loss)), jax.jit(loss)
+    d = rng.normal(size=inside.shape)
+    step = 1e-5
+    fd = (value(inside + step * d) - value(inside - step * d)) / (2 * step)
+    np.testing.assert_allclose(np.sum(grad(inside) * d), fd, rtol=1e-7)
+    assert np.all(np.isfinite(grad(CUBE_POINTS)))  # on a face, an edge, a vertex

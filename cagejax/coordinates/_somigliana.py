@@ -109,17 +109,19 @@ def _face_derivatives(y, faces, g):
     """
     e = tuple(vsub(p, y) for p in faces.corners)
     sigma, phi_t, psi, h, logs, d, _ = green_face_terms(e, faces)
-    n = faces.normal
+    lam = [lg[0] for lg in logs]
+    jj = [lg[2] for lg in logs]  # |J_e|^2 = l_e^2 |a^perp|^2
     inv_d = [_inv(dv) for dv in d]
+    inv_q = [_inv(_edge_q(e, d, v)) for v in range(3)]
+    n = faces.normal
     w = (0.0, 0.0, 0.0)  # sum_e m_e int_e r
-    w_grad = []  # m_e (x) grad int_e r
+    grad_e_int = []  # grad int_e r, per edge
     grad_sigma = (0.0, 0.0, 0.0)
     grad_c = []  # grad C_e = grad Lambda_e / (4 pi l_e)
     edge_k = [(0.0, 0.0, 0.0) for _ in range(3)]  # sum_e m_e int_e Gamma_k / r
-    edge_k_grad = [[] for _ in range(3)]  # m_e (x) grad int_e Gamma_k / r
+    grad_edge_k = [{} for _ in range(3)]  # {e: grad int_e Gamma_k / r}, the two edges at corner k
     m_lam = (0.0, 0.0, 0.0)  # sum_e m_e Lambda_e
     for v in range(3):
-        lam, jv, jj = logs[v]
         ll = faces.edge_len[v]
         ia, ib = (v + 1) % 3, (v + 2) % 3
         a, b = e[ia], e[ib]
@@ -128,62 +130,66 @@ def _face_derivatives(y, faces, g):
         s0, s1 = vdot(u, a), vdot(u, b)
         r0, r1 = d[ia], d[ib]
         dr = r1 - r0
-        inv_q = _inv(_edge_q(e, d, v))
-        edge_int = 0.5 * (s1 * r1 - s0 * r0 + (jj / (ll * ll)) * lam)
-        w = _vadd(w, _scale(edge_int, m))
         a_perp = tuple(a[j] - s0 * u[j] for j in range(3))
-        w_grad.append(_outer(m, tuple(-(a_perp[j] * lam + u[j] * dr) for j in range(3))))
+        edge_int = 0.5 * (s1 * r1 - s0 * r0 + (jj[v] / (ll * ll)) * lam[v])
+        w = _vadd(w, _scale(edge_int, m))
+        grad_e_int.append(tuple(-(a_perp[j] * lam[v] + u[j] * dr) for j in range(3)))
         unit_sum = tuple(a[j] * inv_d[ia] + b[j] * inv_d[ib] for j in range(3))  # a/|a| + b/|b|
-        grad_lam = _scale(ll * inv_q, unit_sum)
+        grad_lam = _scale(ll * inv_q[v], unit_sum)
         grad_dr = tuple(a[j] * inv_d[ia] - b[j] * inv_d[ib] for j in range(3))
-        grad_c.append(_scale(inv_q / _FOUR_PI, unit_sum))
-        bs = (r0 + r1) * inv_d[ia] * inv_d[ib] * inv_q / _FOUR_PI
-        grad_sigma = _vadd(grad_sigma, _scale(-bs, jv))
-        m_lam = _vadd(m_lam, _scale(lam, m))
-        ints = {ia: (s1 * lam - dr) / ll, ib: (dr - s0 * lam) / ll}
+        grad_c.append(_scale(inv_q[v] / _FOUR_PI, unit_sum))
+        bs = (r0 + r1) * inv_d[ia] * inv_d[ib] * inv_q[v] / _FOUR_PI
+        grad_sigma = _vadd(grad_sigma, _scale(-bs, vcross(b, a)))
+        m_lam = _vadd(m_lam, _scale(lam[v], m))
+        ints = {ia: (s1 * lam[v] - dr) / ll, ib: (dr - s0 * lam[v]) / ll}
         grads = {
-            ia: tuple((-u[j] * lam + s1 * grad_lam[j] - grad_dr[j]) / ll for j in range(3)),
-            ib: tuple((u[j] * lam - s0 * grad_lam[j] + grad_dr[j]) / ll for j in range(3)),
+            ia: tuple((-u[j] * lam[v] + s1 * grad_lam[j] - grad_dr[j]) / ll for j in range(3)),
+            ib: tuple((u[j] * lam[v] - s0 * grad_lam[j] + grad_dr[j]) / ll for j in range(3)),
         }
         for k in (ia, ib):
             edge_k[k] = _vadd(edge_k[k], _scale(ints[k], m))
-            edge_k_grad[k].append(_outer(m, grads[k]))
+            grad_edge_k[k][v] = grads[k]
 
     grad_psi = tuple(sigma * n[j] - m_lam[j] / _FOUR_PI for j in range(3))
-    coef = [lam / (_FOUR_PI * faces.edge_len[v]) for v, (lam, _, _) in enumerate(logs)]
+    coef = [lam[v] / (_FOUR_PI * faces.edge_len[v]) for v in range(3)]
     p = tuple(-sigma * n[j] + sum(coef[v] * faces.n_cross_edge[v][j] for v in range(3)) for j in range(3))
-    inv_area2 = 1.0 / faces.area2
-
     grads = [tuple(-(_FOUR_PI * h * psi * n[j] + w[j]) / (2.0 * _FOUR_PI) for j in range(3))]
-    nn = _outer(n, n)
-    n_gpsi = _outer(n, grad_psi)
-    c8 = -1.0 / (2.0 * _FOUR_PI)
-    hess = [
-        tuple(
-            tuple(c8 * (-_FOUR_PI * psi * nn[i][j] + _FOUR_PI * h * n_gpsi[i][j] + sum(t[i][j] for t in w_grad))
-                  for j in range(3))
-            for i in range(3)
-        )
-    ]  # fmt: skip
+    grad_phi = []
     for k in range(3):
-        jk = logs[k][1]
         grads.append(tuple(phi_t[k] * n[j] + psi * g[k][j] - edge_k[k][j] / _FOUR_PI for j in range(3)))
+        jk = vcross(e[(k + 2) % 3], e[(k + 1) % 3])
         pxd = vcross(p, faces.edge[k])
         nj = vdot(n, jk)
         cj = [vdot(faces.n_cross_edge[v], jk) for v in range(3)]
-        grad_phi = tuple(
-            (-nj * grad_sigma[j] + sum(cj[v] * grad_c[v][j] for v in range(3)) + pxd[j]) * inv_area2
+        grad_phi.append(tuple(
+            (-nj * grad_sigma[j] + sum(cj[v] * grad_c[v][j] for v in range(3)) + pxd[j]) / faces.area2
             for j in range(3)
-        )
-        n_gphi = _outer(n, grad_phi)
-        g_gpsi = _outer(g[k], grad_psi)
-        hess.append(
-            tuple(
-                tuple(n_gphi[i][j] + g_gpsi[i][j] - sum(t[i][j] for t in edge_k_grad[k]) / _FOUR_PI for j in range(3))
-                for i in range(3)
-            )
-        )  # fmt: skip
-    return grads, hess, (phi_t, psi, h)
+        ))  # fmt: skip
+    factors = (grad_psi, grad_e_int, grad_phi, grad_edge_k)
+    return grads, factors, (phi_t, psi, h)
+
+
+def _hessian_entries(factors, psi, h, faces, g):
+    """The Hessians from the first-derivative factors of `_face_derivatives`, as nested tuples
+    ``H[0..3][j][l] = d_l grad_j`` (``psibar``, then ``psi^k``):
+
+        H(psibar) = -(4 pi (-psi n n^T + h n grad(psi)^T) + sum_e m_e grad(int_e r)^T) / (8 pi)
+        H(psi^k)  = n grad(phi^k)^T + g_k grad(psi)^T - sum_e m_e grad(int_e Gamma_k / r)^T / (4 pi)
+    """
+    grad_psi, grad_e_int, grad_phi, grad_edge_k = factors
+    n = faces.normal
+    ms = [tuple(c / faces.edge_len[v] for c in faces.n_cross_edge[v]) for v in range(3)]
+    c8 = -1.0 / (2.0 * _FOUR_PI)
+    hess = [tuple(tuple(
+        c8 * (-_FOUR_PI * psi * n[i] * n[j] + _FOUR_PI * h * n[i] * grad_psi[j]
+              + sum(ms[v][i] * grad_e_int[v][j] for v in range(3)))
+        for j in range(3)) for i in range(3))]  # fmt: skip
+    for k in range(3):
+        hess.append(tuple(tuple(
+            n[i] * grad_phi[k][j] + g[k][i] * grad_psi[j]
+            - sum(ms[v][i] * gr[j] for v, gr in grad_edge_k[k].items()) / _FOUR_PI
+            for j in range(3)) for i in range(3)))  # fmt: skip
+    return hess
 
 
 def _gradients(y, faces, g):
@@ -195,12 +201,14 @@ def _gradients(y, faces, g):
 def _hessians(y, faces, g):
     """Closed-form Hessians of ``psibar_t`` and ``psi_t^k`` at ``y``, ``(4, 3, t, 3)`` (the layout
     of ``jax.jacfwd(_gradients)``)."""
-    _, hess, _ = _face_derivatives(y, faces, g)
+    _, factors, (_, psi, h) = _face_derivatives(y, faces, g)
+    hess = _hessian_entries(factors, psi, h, faces, g)
     return jnp.stack([jnp.stack([jnp.stack(row, axis=-1) for row in hm]) for hm in hess])
 
 
-def _sc_point(x, faces, g, normal, incidence, diag, rel_eps, nu):
-    grads, hess, (_, _, h) = _face_derivatives(x, faces, g)
+def _sc_point(x, faces, g, incidence, diag, rel_eps, nu):
+    grads, factors, (_, psi_raw, h) = _face_derivatives(x, faces, g)
+    hess = _hessian_entries(factors, psi_raw, h, faces, g)
     e = tuple(vsub(p, x) for p in faces.corners)
     sigma, _ = boundary_sigma(e, faces, diag, rel_eps)
     _, phi_t, psi, _, _, _, _ = green_face_terms(e, faces, sigma_override=sigma)
@@ -216,8 +224,6 @@ def _sc_point(x, faces, g, normal, incidence, diag, rel_eps, nu):
             (phi_t[k] if i == j else 0.0) + c1 * (n[i] * gk[j] - gk[i] * n[j]) + c2 * h * hess[k + 1][i][j]
             for i in range(3) for j in range(3)
         ])  # fmt: skip
-    k_comp = jax.lax.optimization_barrier(k_comp)
-    t_comp = jax.lax.optimization_barrier(t_comp)
     k_mat = jnp.stack(k_comp, axis=-1).reshape(-1, 3, 3)
     blocks = jnp.stack([jnp.concatenate([t_comp[k][c] for k in range(3)]) for c in range(9)])  # (9, 3t)
     t_vertex = (blocks @ incidence).T.reshape(-1, 3, 3)
@@ -267,14 +273,13 @@ def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size):
     faces = face_set(vertices, triangles)
     area_sq = faces.area2 * faces.area2
     g = [tuple(c / area_sq for c in vcross(faces.edge[k], faces.normal2)) for k in range(3)]
-    normal = jnp.stack(faces.normal, axis=-1)
     c = vertices.shape[0]
     incidence = jax.nn.one_hot(triangles.T.reshape(-1), c, dtype=dtype)
     diag = bbox_diagonal(vertices)
     rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
 
     def kernel(x):
-        return _sc_point(x, faces, g, normal, incidence, diag, rel_eps, nu)
+        return _sc_point(x, faces, g, incidence, diag, rel_eps, nu)
 
     return map_points(kernel, points, batch_size=batch_size, work_per_point=64 * triangles.shape[0])
 
