@@ -30,7 +30,7 @@ from _timing import best_time, parser, peak_rss_mb, print_table, setup
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--points", type=int, default=None, help="number of model points (default: all)")
-    p.add_argument("--sc-points", type=int, default=1000, help="points for Somigliana (the slowest bind)")
+    p.add_argument("--sc-points", type=int, default=None, help="points for Somigliana (default: all)")
     args = p.parse_args()
     setup(args)
 
@@ -43,7 +43,7 @@ def main() -> None:
     mesh, cage = shapes.spot()
     points = np.asarray(mesh.vertices)
     n = 64 if args.smoke else (args.points or len(points))
-    n_sc = 16 if args.smoke else min(args.sc_points, n)
+    n_sc = 16 if args.smoke else min(args.sc_points or n, n)
     points = points[:n]
     dtype = np.float32 if args.float32 else np.float64
     points = points.astype(dtype)

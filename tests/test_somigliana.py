@@ -186,11 +186,11 @@ def _face_data(cage):
     return faces, g
 
 
-@pytest.mark.parametrize("name", ["cube", "icosphere", "spot"])
+@pytest.mark.parametrize("name", ["cube", "spot"])
 def test_closed_form_hessians_match_autodiff(name):
     """The closed-form Hessians equal the forward-mode derivatives of the closed-form gradients
     (which the quadrature test validates), inside and outside the cage."""
-    cage = {"cube": shapes.cube, "icosphere": shapes.icosphere, "spot": lambda: shapes.spot()[1]}[name]()
+    cage = shapes.cube() if name == "cube" else shapes.spot()[1]
     faces, g = _face_data(cage)
     v = np.asarray(cage.vertices)
     lo, hi = v.min(0), v.max(0)

@@ -12,8 +12,9 @@ Michel, Chen 2024, Eq. 49; FORMULAS.md §7.3), with ``mu = 1`` (``T`` does not d
 
 with ``psi_t = int_t 1/(4 pi r)`` and ``phi_t^k`` the Green coordinate terms (§5.1),
 ``psibar_t = int_t r / (8 pi)``, ``psi_t^k = int_t Gamma_k / (4 pi r)`` and ``h_t = n . (t_0 - x)``.
-Their gradients are closed forms (divergence theorem in the face plane, see `_gradients`);
-the Hessians are the forward-mode derivatives of those closed forms.
+Their gradients and Hessians are closed forms too (divergence theorem in the face plane, then
+differentiated analytically; see `_face_derivatives`): every face term is O(1) elementwise work
+in the structure-of-arrays layout, like MVC or Green coordinates, with no autodiff in the kernel.
 """
 
 from __future__ import annotations
@@ -83,9 +84,10 @@ def _vadd(*vs):
 def _face_derivatives(y, faces, g):
     """Closed-form first and second derivatives of ``psibar_t`` and ``psi_t^k`` at ``y``.
 
-    Returns SoA values ``(grads, hessians, extras)``: ``grads[0] = grad psibar``,
-    ``grads[1 + k] = grad psi^k`` (3-tuples of ``(t,)`` arrays); ``hessians`` the same order,
-    3x3 nested tuples with ``H[j][l] = d_l grad_j``; ``extras = (phi_t, psi, h)`` (raw solid angle).
+    Returns SoA values ``(grads, factors, (phi_t, psi, h))`` (raw solid angle, no on-cage
+    snapping): ``grads[0] = grad psibar`` and ``grads[1 + k] = grad psi^k`` (3-tuples of ``(t,)``
+    arrays); ``factors`` the first derivatives the Hessians are made of (`_hessian_entries`):
+    ``grad psi``, ``grad int_e r`` per edge, ``grad phi^k`` and ``{e: grad int_e Gamma_k / r}``.
 
     Gradients (divergence theorem in the face plane, ``m_e`` the outward in-plane edge normals,
     ``u_e`` the edge directions, ``a_e`` the offset from ``y`` to the edge start and
@@ -104,8 +106,9 @@ def _face_derivatives(y, faces, g):
         grad phi^k     = (-(n . J_k) grad sigma + sum_e ((n x d_e) . J_k) grad C_e + P x d_k) / (2 A)
 
     (``a, b`` the offsets to the two ends of edge ``e``, ``J_e = b x a``, ``P``, ``C_e`` the
-    Green-coordinate terms of §5.1). Every reciprocal is guarded, so points on the lines of the
-    edges and on the vertices give finite values.
+    Green-coordinate terms of §5.1, ``grad C_e = grad Lambda_e / (4 pi l_e)``). Every reciprocal
+    is guarded (0 where it is singular, as the log term is on its edge segment), so points on
+    faces, on the lines of the edges and on vertices give finite values and gradients.
     """
     e = tuple(vsub(p, y) for p in faces.corners)
     sigma, phi_t, psi, h, logs, d, _ = green_face_terms(e, faces)
@@ -281,7 +284,7 @@ def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size):
     def kernel(x):
         return _sc_point(x, faces, g, incidence, diag, rel_eps, nu)
 
-    return map_points(kernel, points, batch_size=batch_size, work_per_point=64 * triangles.shape[0])
+    return map_points(kernel, points, batch_size=batch_size, work_per_point=8 * triangles.shape[0])
 
 
 # ---------------------------------------------------------------------------------------------
