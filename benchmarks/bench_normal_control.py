@@ -7,18 +7,22 @@ around Spot), and the memory of the Somigliana 3x3 blocks.
 Timings are best-of-3 wall times after a compile run, on a shared machine: noisy, compare the
 ratios within one run only.
 
-Measured on the shared 2-core machine (load average ~14, so absolute numbers are inflated;
+Measured on the shared 2-core machine (load average ~3.7, so absolute numbers are inflated;
 float64, Spot 2930 points, 120-vertex / 236-triangle cage; box = 3x3x3-quad box around Spot):
 
     method                      points  bind s  bind/pt vs mvc  pose ms  pose/pt vs mvc
-    mvc                         2930    0.135   1               0.39     1
-    green                       2930    0.094   0.69            1.70     4.4
-    green exterior=True         2930    0.26    1.9             1.64     4.2
-    somigliana (global)         1000    49.8    1080            15.9     121
-    somigliana local bulging=1  1000    55.1    1196            324      2463
-    mvc (box, triangulated)     2930    0.079   1               0.20     1
-    qgc (box quads)             2930    25.0    315             1.01     5.1
+    mvc                         2930    0.056   1               0.32     1
+    green                       2930    0.095   1.7             0.79     2.4
+    green exterior=True         2930    0.12    2.1             1.33     4.1
+    somigliana (global)         2930    0.67    12.0            51.5     160
+    somigliana local bulging=1  2930    0.69    12.3            141      438
+    mvc (box, triangulated)     2930    0.028   1               0.20     1
+    qgc (box quads)             2930    5.6     202             0.78     3.9
     SC blocks: 3204 numbers per point = 25 KiB float64 (12.5 KiB float32); 100k points 2.39 GiB
+
+Somigliana binding used forward-mode Hessians before (about 200-1000x MVC, depending on the
+load); its closed-form Hessians make it about 12x. Run from the repository root with
+`PYTHONPATH=.` to time a working tree rather than an installed cagejax.
 """
 
 from __future__ import annotations
