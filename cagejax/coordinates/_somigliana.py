@@ -63,16 +63,6 @@ def _edge_q(e, d, v):
     return jnp.where(ab < 0, safe_div(vdot(jv, jv), dd - ab), dd + ab)
 
 
-def _outer(p, q):
-    """SoA outer product ``p q^T`` as a 3x3 nested tuple."""
-    return tuple(tuple(p[i] * q[j] for j in range(3)) for i in range(3))
-
-
-def _madd(*terms):
-    """Sum of 3x3 nested-tuple matrices."""
-    return tuple(tuple(sum(t[i][j] for t in terms) for j in range(3)) for i in range(3))
-
-
 def _scale(c, v):
     return tuple(c * x for x in v)
 
@@ -145,13 +135,13 @@ def _face_derivatives(y, faces, g):
         grad_sigma = _vadd(grad_sigma, _scale(-bs, vcross(b, a)))
         m_lam = _vadd(m_lam, _scale(lam[v], m))
         ints = {ia: (s1 * lam[v] - dr) / ll, ib: (dr - s0 * lam[v]) / ll}
-        grads = {
+        grad_ints = {
             ia: tuple((-u[j] * lam[v] + s1 * grad_lam[j] - grad_dr[j]) / ll for j in range(3)),
             ib: tuple((u[j] * lam[v] - s0 * grad_lam[j] + grad_dr[j]) / ll for j in range(3)),
         }
         for k in (ia, ib):
             edge_k[k] = _vadd(edge_k[k], _scale(ints[k], m))
-            grad_edge_k[k][v] = grads[k]
+            grad_edge_k[k][v] = grad_ints[k]
 
     grad_psi = tuple(sigma * n[j] - m_lam[j] / _FOUR_PI for j in range(3))
     coef = [lam[v] / (_FOUR_PI * faces.edge_len[v]) for v in range(3)]
