@@ -12,8 +12,9 @@ Michel, Chen 2024, Eq. 49; FORMULAS.md §7.3), with ``mu = 1`` (``T`` does not d
 
 with ``psi_t = int_t 1/(4 pi r)`` and ``phi_t^k`` the Green coordinate terms (§5.1),
 ``psibar_t = int_t r / (8 pi)``, ``psi_t^k = int_t Gamma_k / (4 pi r)`` and ``h_t = n . (t_0 - x)``.
-Their gradients are closed forms (divergence theorem in the face plane, see `_gradients`);
-the Hessians are the forward-mode derivatives of those closed forms.
+Their gradients and Hessians are closed forms too (divergence theorem in the face plane, then
+differentiated analytically; see `_face_derivatives`): every face term is O(1) elementwise work
+in the structure-of-arrays layout, like MVC or Green coordinates, with no autodiff in the kernel.
 """
 
 from __future__ import annotations
@@ -24,7 +25,16 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
-from .._numerics import bbox_diagonal, default_rel_eps, floating_dtype, safe_sqrt, vcross, vdot, vsub
+from .._numerics import (
+    bbox_diagonal,
+    default_rel_eps,
+    floating_dtype,
+    safe_div,
+    safe_sqrt,
+    vcross,
+    vdot,
+    vsub,
+)
 from .._registry import Method, MethodProperties, register
 from ._green import boundary_sigma, face_set, green_face_terms, lipman_stretch, unit_normals
 
@@ -38,60 +48,178 @@ def check_nu(nu) -> float:
     return nu
 
 
-def _gradients(y, faces, g):
-    """Closed-form ``grad psibar_t`` and ``grad psi_t^k`` at ``y``, stacked ``(4, 3, t)``.
+def _inv(x):
+    """``1 / x`` with 0 (value and derivative) where ``x == 0``."""
+    return safe_div(jnp.ones_like(x), x)
 
-    ``grad psibar = -(4 pi h psi n + sum_e m_e (s r |_e + a_e^2 Lambda_e) / 2) / (8 pi)`` and
-    ``grad psi^k = phi^k n + psi g_k - sum_e m_e int_e Gamma_k / r / (4 pi)`` (divergence theorem
-    in the face plane; ``m_e`` the outward in-plane edge normals, ``a_e`` the distance to the
-    edge line, ``int_e 1/r = Lambda_e``, ``int_e s/r = r |_e``)."""
+
+def _edge_q(e, d, v):
+    """``q_v = |e_{v+1}| |e_{v+2}| + e_{v+1} . e_{v+2} >= 0`` without cancellation (as in
+    `edge_log_terms`): 0 on the closed edge segment."""
+    a, b = e[(v + 1) % 3], e[(v + 2) % 3]
+    ab = vdot(a, b)
+    dd = d[(v + 1) % 3] * d[(v + 2) % 3]
+    jv = vcross(b, a)
+    return jnp.where(ab < 0, safe_div(vdot(jv, jv), dd - ab), dd + ab)
+
+
+def _scale(c, v):
+    return tuple(c * x for x in v)
+
+
+def _vadd(*vs):
+    return tuple(sum(v[j] for v in vs) for j in range(3))
+
+
+def _face_derivatives(y, faces, g):
+    """Closed-form first and second derivatives of ``psibar_t`` and ``psi_t^k`` at ``y``.
+
+    Returns SoA values ``(grads, factors, (phi_t, psi, h))`` (raw solid angle, no on-cage
+    snapping): ``grads[0] = grad psibar`` and ``grads[1 + k] = grad psi^k`` (3-tuples of ``(t,)``
+    arrays); ``factors`` the first derivatives the Hessians are made of (`_hessian_entries`):
+    ``grad psi``, ``grad int_e r`` per edge, ``grad phi^k`` and ``{e: grad int_e Gamma_k / r}``.
+
+    Gradients (divergence theorem in the face plane, ``m_e`` the outward in-plane edge normals,
+    ``u_e`` the edge directions, ``a_e`` the offset from ``y`` to the edge start and
+    ``a_e^perp`` its part normal to the edge, ``s`` the coordinate along the edge):
+
+        grad psibar = -(4 pi h psi n + sum_e m_e int_e r) / (8 pi)
+        grad psi^k  = phi^k n + psi g_k - sum_e m_e int_e Gamma_k / r / (4 pi)
+
+    with ``int_e r = (s r |_e + |a^perp|^2 Lambda_e) / 2``, ``int_e 1/r = Lambda_e`` and
+    ``int_e s/r = r |_e``. Their derivatives are again closed forms:
+
+        grad int_e r   = -(a^perp Lambda_e + u_e r |_e)
+        grad Lambda_e  = l_e (a / |a| + b / |b|) / q_e,   q_e = |a| |b| + a . b
+        grad psi       = sigma n - sum_e m_e Lambda_e / (4 pi)
+        grad sigma     = -sum_e J_e (|a| + |b|) / (4 pi |a| |b| q_e)   (solid angle, Biot-Savart)
+        grad phi^k     = (-(n . J_k) grad sigma + sum_e ((n x d_e) . J_k) grad C_e + P x d_k) / (2 A)
+
+    (``a, b`` the offsets to the two ends of edge ``e``, ``J_e = b x a``, ``P``, ``C_e`` the
+    Green-coordinate terms of §5.1, ``grad C_e = grad Lambda_e / (4 pi l_e)``). Every reciprocal
+    is guarded (0 where it is singular, as the log term is on its edge segment), so points on
+    faces, on the lines of the edges and on vertices give finite values and gradients.
+    """
     e = tuple(vsub(p, y) for p in faces.corners)
-    _, phi_t, psi, h, logs, d, _ = green_face_terms(e, faces)
+    sigma, phi_t, psi, h, logs, d, _ = green_face_terms(e, faces)
+    lam = [lg[0] for lg in logs]
+    jj = [lg[2] for lg in logs]  # |J_e|^2 = l_e^2 |a^perp|^2
+    inv_d = [_inv(dv) for dv in d]
+    inv_q = [_inv(_edge_q(e, d, v)) for v in range(3)]
     n = faces.normal
-    w = [0.0, 0.0, 0.0]
-    edge_k = [[0.0, 0.0, 0.0] for _ in range(3)]  # sum_e m_e int_e Gamma_k / r, per k
+    w = (0.0, 0.0, 0.0)  # sum_e m_e int_e r
+    grad_e_int = []  # grad int_e r, per edge
+    grad_sigma = (0.0, 0.0, 0.0)
+    grad_c = []  # grad C_e = grad Lambda_e / (4 pi l_e)
+    edge_k = [(0.0, 0.0, 0.0) for _ in range(3)]  # sum_e m_e int_e Gamma_k / r
+    grad_edge_k = [{} for _ in range(3)]  # {e: grad int_e Gamma_k / r}, the two edges at corner k
+    m_lam = (0.0, 0.0, 0.0)  # sum_e m_e Lambda_e
     for v in range(3):
-        lam, _, jj = logs[v]
         ll = faces.edge_len[v]
-        a, b = e[(v + 1) % 3], e[(v + 2) % 3]
+        ia, ib = (v + 1) % 3, (v + 2) % 3
+        a, b = e[ia], e[ib]
         u = tuple(-c / ll for c in faces.edge[v])  # from t_{v+1} to t_{v+2}
         m = tuple(c / ll for c in faces.n_cross_edge[v])  # outward in-plane edge normal
         s0, s1 = vdot(u, a), vdot(u, b)
-        r0, r1 = d[(v + 1) % 3], d[(v + 2) % 3]
-        edge_int = 0.5 * (s1 * r1 - s0 * r0 + (jj / (ll * ll)) * lam)
-        w = [w[j] + m[j] * edge_int for j in range(3)]
-        ints = {(v + 1) % 3: (s1 * lam - (r1 - r0)) / ll, (v + 2) % 3: ((r1 - r0) - s0 * lam) / ll}
-        for k, val in ints.items():
-            edge_k[k] = [edge_k[k][j] + m[j] * val for j in range(3)]
-    out = [jnp.stack([-(_FOUR_PI * h * psi * n[j] + w[j]) / (2.0 * _FOUR_PI) for j in range(3)])]
+        r0, r1 = d[ia], d[ib]
+        dr = r1 - r0
+        a_perp = tuple(a[j] - s0 * u[j] for j in range(3))
+        edge_int = 0.5 * (s1 * r1 - s0 * r0 + (jj[v] / (ll * ll)) * lam[v])
+        w = _vadd(w, _scale(edge_int, m))
+        grad_e_int.append(tuple(-(a_perp[j] * lam[v] + u[j] * dr) for j in range(3)))
+        unit_sum = tuple(a[j] * inv_d[ia] + b[j] * inv_d[ib] for j in range(3))  # a/|a| + b/|b|
+        grad_lam = _scale(ll * inv_q[v], unit_sum)
+        grad_dr = tuple(a[j] * inv_d[ia] - b[j] * inv_d[ib] for j in range(3))
+        grad_c.append(_scale(inv_q[v] / _FOUR_PI, unit_sum))
+        bs = (r0 + r1) * inv_d[ia] * inv_d[ib] * inv_q[v] / _FOUR_PI
+        grad_sigma = _vadd(grad_sigma, _scale(-bs, vcross(b, a)))
+        m_lam = _vadd(m_lam, _scale(lam[v], m))
+        ints = {ia: (s1 * lam[v] - dr) / ll, ib: (dr - s0 * lam[v]) / ll}
+        grad_ints = {
+            ia: tuple((-u[j] * lam[v] + s1 * grad_lam[j] - grad_dr[j]) / ll for j in range(3)),
+            ib: tuple((u[j] * lam[v] - s0 * grad_lam[j] + grad_dr[j]) / ll for j in range(3)),
+        }
+        for k in (ia, ib):
+            edge_k[k] = _vadd(edge_k[k], _scale(ints[k], m))
+            grad_edge_k[k][v] = grad_ints[k]
+
+    grad_psi = tuple(sigma * n[j] - m_lam[j] / _FOUR_PI for j in range(3))
+    coef = [lam[v] / (_FOUR_PI * faces.edge_len[v]) for v in range(3)]
+    p = tuple(-sigma * n[j] + sum(coef[v] * faces.n_cross_edge[v][j] for v in range(3)) for j in range(3))
+    grads = [tuple(-(_FOUR_PI * h * psi * n[j] + w[j]) / (2.0 * _FOUR_PI) for j in range(3))]
+    grad_phi = []
     for k in range(3):
-        out.append(jnp.stack([phi_t[k] * n[j] + psi * g[k][j] - edge_k[k][j] / _FOUR_PI for j in range(3)]))
-    return jnp.stack(out)
+        grads.append(tuple(phi_t[k] * n[j] + psi * g[k][j] - edge_k[k][j] / _FOUR_PI for j in range(3)))
+        jk = vcross(e[(k + 2) % 3], e[(k + 1) % 3])
+        pxd = vcross(p, faces.edge[k])
+        nj = vdot(n, jk)
+        cj = [vdot(faces.n_cross_edge[v], jk) for v in range(3)]
+        grad_phi.append(tuple(
+            (-nj * grad_sigma[j] + sum(cj[v] * grad_c[v][j] for v in range(3)) + pxd[j]) / faces.area2
+            for j in range(3)
+        ))  # fmt: skip
+    factors = (grad_psi, grad_e_int, grad_phi, grad_edge_k)
+    return grads, factors, (phi_t, psi, h)
 
 
-def _sc_point(x, faces, g, normal, incidence, diag, rel_eps, nu):
-    def with_value(y):
-        grad = _gradients(y, faces, g)
-        return grad, grad
+def _hessian_entries(factors, psi, h, faces, g):
+    """The Hessians from the first-derivative factors of `_face_derivatives`, as nested tuples
+    ``H[0..3][j][l] = d_l grad_j`` (``psibar``, then ``psi^k``):
 
-    hess, grad = jax.jacfwd(with_value, has_aux=True)(x)  # (4, 3, t, 3), (4, 3, t)
-    hess = jnp.moveaxis(hess, 2, 1)  # (4, t, 3, 3)
-    grad = jnp.moveaxis(grad, 2, 1)  # (4, t, 3)
+        H(psibar) = -(4 pi (-psi n n^T + h n grad(psi)^T) + sum_e m_e grad(int_e r)^T) / (8 pi)
+        H(psi^k)  = n grad(phi^k)^T + g_k grad(psi)^T - sum_e m_e grad(int_e Gamma_k / r)^T / (4 pi)
+    """
+    grad_psi, grad_e_int, grad_phi, grad_edge_k = factors
+    n = faces.normal
+    ms = [tuple(c / faces.edge_len[v] for c in faces.n_cross_edge[v]) for v in range(3)]
+    c8 = -1.0 / (2.0 * _FOUR_PI)
+    hess = [tuple(tuple(
+        c8 * (-_FOUR_PI * psi * n[i] * n[j] + _FOUR_PI * h * n[i] * grad_psi[j]
+              + sum(ms[v][i] * grad_e_int[v][j] for v in range(3)))
+        for j in range(3)) for i in range(3))]  # fmt: skip
+    for k in range(3):
+        hess.append(tuple(tuple(
+            n[i] * grad_phi[k][j] + g[k][i] * grad_psi[j]
+            - sum(ms[v][i] * gr[j] for v, gr in grad_edge_k[k].items()) / _FOUR_PI
+            for j in range(3)) for i in range(3)))  # fmt: skip
+    return hess
+
+
+def _gradients(y, faces, g):
+    """Closed-form ``grad psibar_t`` and ``grad psi_t^k`` at ``y``, stacked ``(4, 3, t)``."""
+    grads, _, _ = _face_derivatives(y, faces, g)
+    return jnp.stack([jnp.stack(gr) for gr in grads])
+
+
+def _hessians(y, faces, g):
+    """Closed-form Hessians of ``psibar_t`` and ``psi_t^k`` at ``y``, ``(4, 3, t, 3)`` (the layout
+    of ``jax.jacfwd(_gradients)``)."""
+    _, factors, (_, psi, h) = _face_derivatives(y, faces, g)
+    hess = _hessian_entries(factors, psi, h, faces, g)
+    return jnp.stack([jnp.stack([jnp.stack(row, axis=-1) for row in hm]) for hm in hess])
+
+
+def _sc_point(x, faces, g, incidence, diag, rel_eps, nu):
+    grads, factors, (_, psi_raw, h) = _face_derivatives(x, faces, g)
+    hess = _hessian_entries(factors, psi_raw, h, faces, g)
     e = tuple(vsub(p, x) for p in faces.corners)
     sigma, _ = boundary_sigma(e, faces, diag, rel_eps)
-    _, phi_t, psi, h, _, _, _ = green_face_terms(e, faces, sigma_override=sigma)
-    dtype = psi.dtype
-    eye = jnp.eye(3, dtype=dtype)
+    _, phi_t, psi, _, _, _, _ = green_face_terms(e, faces, sigma_override=sigma)
+    n = faces.normal
     c1 = (1.0 - 2.0 * nu) / (2.0 * (1.0 - nu))
     c2 = 1.0 / (2.0 * (1.0 - nu))
-    k_mat = psi[:, None, None] * eye[None] - c2 * hess[0]
-    t_blocks = []
+    # 3x3 blocks as 9 SoA components (row-major), faces on the minor axis
+    k_comp = [(psi if i == j else 0.0) - c2 * hess[0][i][j] for i in range(3) for j in range(3)]
+    t_comp = []
     for k in range(3):
-        gk = grad[k + 1]  # (t, 3)
-        skew = normal[:, :, None] * gk[:, None, :] - gk[:, :, None] * normal[:, None, :]
-        tk = phi_t[k][:, None, None] * eye[None] + c1 * skew + c2 * h[:, None, None] * hess[k + 1]
-        t_blocks.append(tk.reshape(-1, 9))
-    t_vertex = (incidence.T @ jnp.concatenate(t_blocks)).reshape(-1, 3, 3)
+        gk = grads[k + 1]
+        t_comp.append([
+            (phi_t[k] if i == j else 0.0) + c1 * (n[i] * gk[j] - gk[i] * n[j]) + c2 * h * hess[k + 1][i][j]
+            for i in range(3) for j in range(3)
+        ])  # fmt: skip
+    k_mat = jnp.stack(k_comp, axis=-1).reshape(-1, 3, 3)
+    blocks = jnp.stack([jnp.concatenate([t_comp[k][c] for k in range(3)]) for c in range(9)])  # (9, 3t)
+    t_vertex = (blocks @ incidence).T.reshape(-1, 3, 3)
     phi = jnp.concatenate(phi_t) @ incidence
     return phi, t_vertex, k_mat
 
@@ -138,16 +266,15 @@ def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size):
     faces = face_set(vertices, triangles)
     area_sq = faces.area2 * faces.area2
     g = [tuple(c / area_sq for c in vcross(faces.edge[k], faces.normal2)) for k in range(3)]
-    normal = jnp.stack(faces.normal, axis=-1)
     c = vertices.shape[0]
     incidence = jax.nn.one_hot(triangles.T.reshape(-1), c, dtype=dtype)
     diag = bbox_diagonal(vertices)
     rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
 
     def kernel(x):
-        return _sc_point(x, faces, g, normal, incidence, diag, rel_eps, nu)
+        return _sc_point(x, faces, g, incidence, diag, rel_eps, nu)
 
-    return map_points(kernel, points, batch_size=batch_size, work_per_point=64 * triangles.shape[0])
+    return map_points(kernel, points, batch_size=batch_size, work_per_point=8 * triangles.shape[0])
 
 
 # ---------------------------------------------------------------------------------------------
