@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 import resource
+import sys
 import time
+from pathlib import Path
+
+
+# time this checkout's cagejax, not whichever is installed (the script's folder comes first)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 

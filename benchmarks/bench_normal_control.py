@@ -21,8 +21,7 @@ float64, Spot 2930 points, 120-vertex / 236-triangle cage; box = 3x3x3-quad box 
     SC blocks: 3204 numbers per point = 25 KiB float64 (12.5 KiB float32); 100k points 2.39 GiB
 
 Somigliana binding used forward-mode Hessians before (about 200-1000x MVC, depending on the
-load); its closed-form Hessians make it about 12x. Run from the repository root with
-`PYTHONPATH=.` to time a working tree rather than an installed cagejax.
+load); its closed-form Hessians make it about 12x.
 """
 
 from __future__ import annotations
