@@ -7,10 +7,19 @@ from jax.test_util import check_grads
 
 import cagejax as cj
 from cagejax import shapes
-from cagejax._numerics import vcross
+from cagejax._numerics import safe_sqrt, vcross
 from cagejax.coordinates import somigliana, somigliana_deform
-from cagejax.coordinates._green import face_set, unit_normals
-from cagejax.coordinates._somigliana import _gradients, _hessians
+from cagejax.coordinates._green import face_set, lipman_stretch, unit_normals
+from cagejax.coordinates._somigliana import (
+    _areas,
+    _cayley,
+    _face_frames,
+    _gradients,
+    _hessians,
+    _swept_volumes,
+    check_nu,
+    similarity_registration,
+)
 
 # FORMULAS.md §13 (cube [-1, 1]^3, x = (0.2, -0.1, 0.4), nu = 0.3, mu = 1)
 T0_REF = [[0.125055508512, 0.018097448912, 0.044807037151], [0.024969688273, 0.118409640097, 0.036322011384],
@@ -133,6 +142,85 @@ def test_similarity_exact_rigid_invariant(l_prism, l_coords, variant, blend, bul
     if variant == "local" or bulging:
         plain = somigliana_deform(t_vertex, k_face, v, deformed, t, nu=NU)
         assert np.abs(y - plain).max() > 1e-4  # the variant changes the result
+
+
+def _reference_deform(t_vertex, k_face, rest_vertices, deformed_vertices, triangles, *, nu=0.3, variant="global",
+                       blend=1.0, bulging=0.0):  # fmt: skip
+    """main's pose before the GEMM rewrite (per-point einsums), kept as the reference."""
+    nu = check_nu(nu)
+    if variant not in ("global", "local"):
+        raise ValueError(f"variant must be 'global' or 'local', got {variant!r}")
+    t_vertex, k_face = jnp.asarray(t_vertex), jnp.asarray(k_face)
+    deformed = jnp.asarray(deformed_vertices)
+    dtype = jnp.result_type(t_vertex.dtype, deformed.dtype)
+    rest = jnp.asarray(rest_vertices).astype(dtype)
+    deformed = deformed.astype(dtype)
+    t_vertex, k_face = t_vertex.astype(dtype), k_face.astype(dtype)
+    triangles = jnp.asarray(triangles, dtype=jnp.int32)
+    blend = float(blend) if variant == "local" else 0.0
+
+    r, s_g, trans = similarity_registration(rest, deformed)
+    n0 = unit_normals(rest, triangles)
+    area0 = _areas(rest, triangles)
+    t_count = triangles.shape[0]
+    if blend == 0.0:
+        r_face = jnp.broadcast_to(r, (t_count, 3, 3))
+        s_f = jnp.broadcast_to(s_g, (t_count,))
+    else:
+        frame_rest = _face_frames(rest, triangles)
+        frame_def = _face_frames(deformed, triangles)
+        r_local = frame_def @ frame_rest.swapaxes(-1, -2)
+        rel = jnp.einsum("ba,tbc->tac", r, r_local)  # R^T r_f
+        r_face = jnp.einsum("ab,tbc->tac", r, _cayley(blend * _cayley(rel)))
+        stretch = lipman_stretch(rest, deformed, triangles)
+        ratio = _areas(deformed, triangles) / area0
+        s_f = blend * 0.5 * safe_sqrt(2.0 * stretch * stretch + 2.0 * ratio) + (1.0 - blend) * s_g
+    h_f = s_f
+    if float(bulging) != 0.0:
+        registered = s_g * rest @ r.T + trans[None, :]
+        a, b, c = (rest[triangles[:, k]] for k in range(3))
+        vol0 = jnp.sum(a * jnp.cross(b, c)) / 6.0 * s_g**3
+        h_f = s_f * jnp.exp(float(bulging) ** 2 * _swept_volumes(registered, deformed, triangles) / vol0)
+    lam = nu / (1.0 - 2.0 * nu)
+    tau = 2.0 * (h_f + lam * (2.0 * s_f + h_f))
+    # force balance: least change (in the A_f-weighted norm) with sum_f A_f tau_f R_f n_f = 0
+    dirs = jnp.einsum("tab,tb->ta", r_face, n0)
+    gram = jnp.einsum("t,ta,tb->ab", area0, dirs, dirs)
+    force = jnp.einsum("t,t,ta->a", area0, tau, dirs)
+    tau = tau - dirs @ jnp.linalg.solve(gram, force)
+    load = tau[:, None] * n0  # tau_f in the rest frame of each face
+
+    if blend == 0.0:
+        local_v = deformed @ r  # rows R^T v'_i
+        y = jnp.einsum("ncab,cb->na", t_vertex, local_v) + jnp.einsum("ntab,tb->na", k_face, load)
+        return y @ r.T
+
+    skew = _cayley(jnp.einsum("ba,tbc->tac", r, r_face))
+    adjacency = jnp.sum(jax.nn.one_hot(triangles, rest.shape[0], dtype=dtype), axis=1)  # (t, c)
+    weight = adjacency * area0[:, None]
+    mean_skew = jnp.einsum("tc,tab->cab", weight, skew) / jnp.sum(weight, axis=0)[:, None, None]
+    r_vertex = jnp.einsum("ab,cbd->cad", r, _cayley(mean_skew))
+    local_v = jnp.einsum("cba,cb->ca", r_vertex, deformed)  # R_i^T v'_i
+    ty = jnp.einsum("cab,ncb->na", r_vertex, jnp.einsum("ncab,cb->nca", t_vertex, local_v))
+    ky = jnp.einsum("tab,ntb->na", r_face, jnp.einsum("ntab,tb->nta", k_face, load))
+    mat = jnp.einsum("cab,ncbd,ced->nae", r_vertex, t_vertex, r_vertex)
+    return jnp.linalg.solve(mat, (ty + ky)[..., None])[..., 0]
+
+
+def test_pose_matches_reference(l_prism, l_coords):
+    """The GEMM pose equals the per-point einsums it replaced, to rounding, single and batched."""
+    _, t_vertex, k_face = l_coords
+    v, t = np.asarray(l_prism.vertices), l_prism.triangles
+    rng = np.random.default_rng(6)
+    batch = v[None] + 0.15 * rng.normal(size=(3, *v.shape))
+    batch[2] = 1.3 * batch[2] @ _rotation(rng).T
+    for variant, blend, bulging in VARIANTS:
+        kw = {"nu": NU, "variant": variant, "blend": blend, "bulging": bulging}
+        ref = np.stack([_reference_deform(t_vertex, k_face, v, d, t, **kw) for d in batch])
+        out = jax.vmap(lambda d: somigliana_deform(t_vertex, k_face, v, d, t, **kw))(batch)  # noqa: B023
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-13 * l_prism.diagonal())
+        np.testing.assert_allclose(somigliana_deform(t_vertex, k_face, v, batch[0], t, **kw), ref[0],
+                                   rtol=0, atol=1e-13 * l_prism.diagonal())  # fmt: skip
 
 
 def test_pose_gradients(l_prism, l_coords):

@@ -438,10 +438,18 @@ def somigliana_deform(
     tau = tau - dirs @ jnp.linalg.solve(gram, force)
     load = tau[:, None] * n0  # tau_f in the rest frame of each face
 
+    # Per-point work: x'_a = sum_{i,b,d} T_i[b, d] W_i[b, d, a] + sum_f K_f[b, d] W_f[b, d, a] is
+    # one GEMM of the stored blocks, contiguous as (n, 9 c) and (n, 9 t), with per-cage weights W
+    # (a vmap over deformed cages batches W into the GEMM's columns: the blocks are read once).
+    n_points = t_vertex.shape[0]
+    t_flat = t_vertex.reshape(n_points, -1)
+    k_flat = k_face.reshape(n_points, -1)
     if blend == 0.0:
+        # x' = R [sum_i T_i R^T v'_i + sum_f K_f tau_f]
         local_v = deformed @ r  # rows R^T v'_i
-        y = jnp.einsum("ncab,cb->na", t_vertex, local_v) + jnp.einsum("ntab,tb->na", k_face, load)
-        return y @ r.T
+        w_t = jnp.einsum("cd,ab->cbda", local_v, r).reshape(-1, 3)
+        w_k = jnp.einsum("td,ab->tbda", load, r).reshape(-1, 3)
+        return t_flat @ w_t + k_flat @ w_k
 
     skew = _cayley(jnp.einsum("ba,tbc->tac", r, r_face))
     adjacency = jnp.sum(jax.nn.one_hot(triangles, rest.shape[0], dtype=dtype), axis=1)  # (t, c)
@@ -449,10 +457,23 @@ def somigliana_deform(
     mean_skew = jnp.einsum("tc,tab->cab", weight, skew) / jnp.sum(weight, axis=0)[:, None, None]
     r_vertex = jnp.einsum("ab,cbd->cad", r, _cayley(mean_skew))
     local_v = jnp.einsum("cba,cb->ca", r_vertex, deformed)  # R_i^T v'_i
-    ty = jnp.einsum("cab,ncb->na", r_vertex, jnp.einsum("ncab,cb->nca", t_vertex, local_v))
-    ky = jnp.einsum("tab,ntb->na", r_face, jnp.einsum("ntab,tb->nta", k_face, load))
-    mat = jnp.einsum("cab,ncbd,ced->nae", r_vertex, t_vertex, r_vertex)
-    return jnp.linalg.solve(mat, (ty + ky)[..., None])[..., 0]
+    # columns 0..2: sum_i R_i T_i R_i^T v'_i; columns 3..11: M = sum_i R_i T_i R_i^T (row-major)
+    w_rhs = jnp.einsum("cab,cd->cbda", r_vertex, local_v).reshape(-1, 3)
+    w_mat = jnp.einsum("cab,ced->cbdae", r_vertex, r_vertex).reshape(-1, 9)
+    out = t_flat @ jnp.concatenate([w_rhs, w_mat], axis=1)
+    rhs = out[:, :3] + k_flat @ jnp.einsum("tab,td->tbda", r_face, load).reshape(-1, 3)
+    return _solve3(out[:, 3:].reshape(n_points, 3, 3), rhs)
+
+
+def _solve3(m, b):
+    """``m^{-1} b`` for a stack of 3x3 systems ``(n, 3, 3)``, ``(n, 3)`` by the adjugate
+    (elementwise, vectorizes; ``m`` is near ``s I`` for the local variant)."""
+    cof = [[m[:, (i + 1) % 3, (j + 1) % 3] * m[:, (i + 2) % 3, (j + 2) % 3]
+            - m[:, (i + 1) % 3, (j + 2) % 3] * m[:, (i + 2) % 3, (j + 1) % 3] for j in range(3)]
+           for i in range(3)]  # fmt: skip
+    det = sum(m[:, 0, j] * cof[0][j] for j in range(3))
+    # m^{-1} = cof^T / det
+    return jnp.stack([sum(cof[j][i] * b[:, j] for j in range(3)) for i in range(3)], axis=-1) / det[:, None]
 
 
 def _compute(points, cage, *, nu=0.3, variant="global", blend=1.0, bulging=0.0, eps=None, batch_size=None):
