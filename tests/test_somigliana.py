@@ -12,7 +12,6 @@ from cagejax.coordinates import somigliana, somigliana_deform
 from cagejax.coordinates._green import face_set, lipman_stretch, unit_normals
 from cagejax.coordinates._somigliana import (
     _areas,
-    _cayley,
     _face_frames,
     _gradients,
     _hessians,
@@ -142,6 +141,11 @@ def test_similarity_exact_rigid_invariant(l_prism, l_coords, variant, blend, bul
     if variant == "local" or bulging:
         plain = somigliana_deform(t_vertex, k_face, v, deformed, t, nu=NU)
         assert np.abs(y - plain).max() > 1e-4  # the variant changes the result
+
+
+def _cayley(m):
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=m.dtype), m.shape)
+    return jnp.linalg.solve((eye + m).swapaxes(-1, -2), (eye - m).swapaxes(-1, -2)).swapaxes(-1, -2)
 
 
 def _reference_deform(t_vertex, k_face, rest_vertices, deformed_vertices, triangles, *, nu=0.3, variant="global",

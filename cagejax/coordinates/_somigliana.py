@@ -328,8 +328,10 @@ def similarity_registration(rest: Float[Array, "c 3"], deformed: Float[Array, "c
 
 
 def _cayley(m):
+    """Cayley map ``(I - m)(I + m)^{-1}`` of a stack ``(..., 3, 3)`` (its own inverse)."""
     eye = jnp.broadcast_to(jnp.eye(3, dtype=m.dtype), m.shape)
-    return jnp.linalg.solve((eye + m).swapaxes(-1, -2), (eye - m).swapaxes(-1, -2)).swapaxes(-1, -2)
+    adj, det = _adjugate(eye + m)
+    return jnp.sum((eye - m)[..., :, :, None] * adj[..., None, :, :], axis=-2) / det[..., None, None]
 
 
 def _face_frames(vertices, triangles):
@@ -465,15 +467,22 @@ def somigliana_deform(
     return _solve3(out[:, 3:].reshape(n_points, 3, 3), rhs)
 
 
+def _adjugate(m):
+    """Adjugate (transposed cofactors) and determinant of a stack of 3x3 matrices ``(..., 3, 3)``:
+    elementwise, so it vectorizes (a batched LAPACK solve of 3x3 systems does not)."""
+    def e(i, j):
+        return m[..., i % 3, j % 3]
+
+    cof = [[e(i + 1, j + 1) * e(i + 2, j + 2) - e(i + 1, j + 2) * e(i + 2, j + 1) for j in range(3)] for i in range(3)]
+    det = sum(m[..., 0, j] * cof[0][j] for j in range(3))
+    adj = jnp.stack([jnp.stack([cof[j][i] for j in range(3)], axis=-1) for i in range(3)], axis=-2)
+    return adj, det
+
+
 def _solve3(m, b):
-    """``m^{-1} b`` for a stack of 3x3 systems ``(n, 3, 3)``, ``(n, 3)`` by the adjugate
-    (elementwise, vectorizes; ``m`` is near ``s I`` for the local variant)."""
-    cof = [[m[:, (i + 1) % 3, (j + 1) % 3] * m[:, (i + 2) % 3, (j + 2) % 3]
-            - m[:, (i + 1) % 3, (j + 2) % 3] * m[:, (i + 2) % 3, (j + 1) % 3] for j in range(3)]
-           for i in range(3)]  # fmt: skip
-    det = sum(m[:, 0, j] * cof[0][j] for j in range(3))
-    # m^{-1} = cof^T / det
-    return jnp.stack([sum(cof[j][i] * b[:, j] for j in range(3)) for i in range(3)], axis=-1) / det[:, None]
+    """``m^{-1} b`` for stacks ``(n, 3, 3)``, ``(n, 3)`` (``m`` is near ``s I`` in the local variant)."""
+    adj, det = _adjugate(m)
+    return jnp.sum(adj * b[:, None, :], axis=-1) / det[:, None]
 
 
 def _compute(points, cage, *, nu=0.3, variant="global", blend=1.0, bulging=0.0, eps=None, batch_size=None):
