@@ -106,7 +106,44 @@ def main() -> None:
         f"{per_point * 8 / 1024:.1f} KiB float64, {per_point * 4 / 1024:.1f} KiB float32 "
         f"(bind(..., dtype='float32')); 100k points: {1e5 * per_point * 8 / 2**30:.2f} GiB float64"
     )
+    pose_table(args, cage, points[:n_sc], dtype, rng)
     print(f"peak RSS {peak_rss_mb():.0f} MB")
+
+
+def pose_table(args, cage, points, dtype, rng) -> None:
+    """Somigliana pose variants against MVC's `weights @ C'` on the same points, in the same run:
+    one pose, a batch of 8 deformed cages, and the gradient of a loss w.r.t. the cage vertices."""
+    import jax
+    import jax.numpy as jnp
+
+    import cagejax as cj
+
+    batch = 8
+    v = np.asarray(cage.vertices)
+    deformed = jnp.asarray(v + 0.02 * cage.diagonal() * rng.normal(size=v.shape), dtype)
+    many = jnp.asarray(v[None] + 0.02 * cage.diagonal() * rng.normal(size=(batch, *v.shape)), dtype)
+    pose = jax.jit(cj.Binding.deform)
+    grad = jax.jit(jax.grad(lambda b, d: jnp.sum(b.deform(d) ** 2), argnums=1))
+    sc = cj.bind(points, cage, method="somigliana")
+    variants = [("mvc", cj.bind(points, cage, method="mvc"))]
+    # T and K do not depend on the pose options: one binding, re-optioned per variant
+    for opts in ({}, {"bulging": 1.0}, {"variant": "local"}, {"variant": "local", "bulging": 1.0}):
+        if args.smoke and opts.get("bulging"):
+            continue
+        options = tuple((k, opts.get(k, val)) for k, val in sc.options)
+        label = "somigliana" + "".join(f" {k}={val}" for k, val in opts.items())
+        variants.append((label, cj.Binding(sc.method, options, sc.cage, sc.points, sc.weights, sc.extra)))
+    rows, ref = [], None
+    for label, b in variants:
+        times = (best_time(pose, b, deformed), best_time(pose, b, many), best_time(grad, b, deformed))
+        ref = ref or times
+        rows.append({
+            "pose": label, "points": len(points), "pose ms": 1e3 * times[0], "vs mvc": times[0] / ref[0],
+            f"x{batch} ms": 1e3 * times[1], f"x{batch} vs mvc": times[1] / ref[1], "grad ms": 1e3 * times[2],
+            "grad vs mvc": times[2] / ref[2],
+        })  # fmt: skip
+    print()
+    print_table(rows)
 
 
 if __name__ == "__main__":
