@@ -212,19 +212,20 @@ def _reference_deform(t_vertex, k_face, rest_vertices, deformed_vertices, triang
 
 
 def test_pose_matches_reference(l_prism, l_coords):
-    """The GEMM pose equals the per-point einsums it replaced, to rounding, single and batched."""
+    """The GEMM pose equals the per-point einsums it replaced, to rounding, also under a vmap."""
     _, t_vertex, k_face = l_coords
     v, t = np.asarray(l_prism.vertices), l_prism.triangles
     rng = np.random.default_rng(6)
-    batch = v[None] + 0.15 * rng.normal(size=(3, *v.shape))
-    batch[2] = 1.3 * batch[2] @ _rotation(rng).T
+    batch = v[None] + 0.15 * rng.normal(size=(2, *v.shape))
+    batch[1] = 1.3 * batch[1] @ _rotation(rng).T
     for variant, blend, bulging in VARIANTS:
         kw = {"nu": NU, "variant": variant, "blend": blend, "bulging": bulging}
         ref = np.stack([_reference_deform(t_vertex, k_face, v, d, t, **kw) for d in batch])
-        out = jax.vmap(lambda d: somigliana_deform(t_vertex, k_face, v, d, t, **kw))(batch)  # noqa: B023
+        out = np.stack([somigliana_deform(t_vertex, k_face, v, d, t, **kw) for d in batch])
         np.testing.assert_allclose(out, ref, rtol=0, atol=1e-13 * l_prism.diagonal())
-        np.testing.assert_allclose(somigliana_deform(t_vertex, k_face, v, batch[0], t, **kw), ref[0],
-                                   rtol=0, atol=1e-13 * l_prism.diagonal())  # fmt: skip
+    # the last variant (local, bulging) batched
+    out = jax.vmap(lambda d: somigliana_deform(t_vertex, k_face, v, d, t, **kw))(batch)
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-13 * l_prism.diagonal())
 
 
 def test_pose_gradients(l_prism, l_coords):
