@@ -7,21 +7,32 @@ around Spot), and the memory of the Somigliana 3x3 blocks.
 Timings are best-of-3 wall times after a compile run, on a shared machine: noisy, compare the
 ratios within one run only.
 
-Measured on the shared 2-core machine (load average ~3.7, so absolute numbers are inflated;
-float64, Spot 2930 points, 120-vertex / 236-triangle cage; box = 3x3x3-quad box around Spot):
+Measured on the shared 2-core machine (load average ~7, so absolute numbers are inflated and
+the two MVC pose times of one run differ 2x; float64, Spot 2930 points, 120-vertex / 236-triangle
+cage; box = 3x3x3-quad box around Spot):
 
     method                      points  bind s  bind/pt vs mvc  pose ms  pose/pt vs mvc
-    mvc                         2930    0.056   1               0.32     1
-    green                       2930    0.095   1.7             0.79     2.4
-    green exterior=True         2930    0.12    2.1             1.33     4.1
-    somigliana (global)         2930    0.67    12.0            51.5     160
-    somigliana local bulging=1  2930    0.69    12.3            141      438
-    mvc (box, triangulated)     2930    0.028   1               0.20     1
-    qgc (box quads)             2930    5.6     202             0.78     3.9
+    mvc                         2930    0.053   1               0.26     1
+    green                       2930    0.071   1.4             0.86     3.4
+    green exterior=True         2930    0.092   1.8             0.90     3.5
+    somigliana (global)         2930    0.92    17              6.2      24
+    somigliana local bulging=1  2930    1.1     21              12.3     48
+    mvc (box, triangulated)     2930    0.019   1               0.14     1
+    qgc (box quads)             2930    8.2     438             1.14     8.0
     SC blocks: 3204 numbers per point = 25 KiB float64 (12.5 KiB float32); 100k points 2.39 GiB
 
+    pose (same run)             points  pose ms  vs mvc  x8 ms  x8 vs mvc  grad ms  grad vs mvc
+    mvc                         2930    0.51     1       1.0    1          0.75     1
+    somigliana                  2930    6.5      13      12.8   13         27       36
+    somigliana bulging=1        2930    5.8      11      15.5   15         21       28
+    somigliana local            2930    9.3      18      29     29         41       54
+    somigliana local bulging=1  2930    8.6      17      38     38         48       64
+
 Somigliana binding used forward-mode Hessians before (about 200-1000x MVC, depending on the
-load); its closed-form Hessians make it about 12x.
+load); its closed-form Hessians make it about 12-17x. Its pose was per-point einsums before
+(150-180x MVC's pose global, 400-480x local, 2000 points); the stored blocks are now read by one
+or two GEMMs against per-cage weights, about 15-25x (the blocks are 27x MVC's weights), and a
+batch of deformed cages widens the GEMMs instead of re-reading the blocks.
 """
 
 from __future__ import annotations
