@@ -148,8 +148,8 @@ def _cayley(m):
     return jnp.linalg.solve((eye + m).swapaxes(-1, -2), (eye - m).swapaxes(-1, -2)).swapaxes(-1, -2)
 
 
-def _reference_deform(t_vertex, k_face, rest_vertices, deformed_vertices, triangles, *, nu=0.3, variant="global",
-                       blend=1.0, bulging=0.0):  # fmt: skip
+def _reference_deform(t_vertex, k_face, rest_vertices, deformed_vertices, triangles, *, nu=0.3,
+                       variant="global", blend=1.0, bulging=0.0):  # fmt: skip
     """main's pose before the GEMM rewrite (per-point einsums), kept as the reference."""
     nu = check_nu(nu)
     if variant not in ("global", "local"):

@@ -447,7 +447,7 @@ def somigliana_deform(
     t_flat = t_vertex.reshape(n_points, -1)
     k_flat = k_face.reshape(n_points, -1)
     if blend == 0.0:
-        # x' = R [sum_i T_i R^T v'_i + sum_f K_f tau_f]
+        # x' = R [sum_i T_i R^T v'_i + sum_f K_f R^T tau_f]
         local_v = deformed @ r  # rows R^T v'_i
         w_t = jnp.einsum("cd,ab->cbda", local_v, r).reshape(-1, 3)
         w_k = jnp.einsum("td,ab->tbda", load, r).reshape(-1, 3)
@@ -470,10 +470,12 @@ def somigliana_deform(
 def _adjugate(m):
     """Adjugate (transposed cofactors) and determinant of a stack of 3x3 matrices ``(..., 3, 3)``:
     elementwise, so it vectorizes (a batched LAPACK solve of 3x3 systems does not)."""
+
     def e(i, j):
         return m[..., i % 3, j % 3]
 
-    cof = [[e(i + 1, j + 1) * e(i + 2, j + 2) - e(i + 1, j + 2) * e(i + 2, j + 1) for j in range(3)] for i in range(3)]
+    cof = [[e(i + 1, j + 1) * e(i + 2, j + 2) - e(i + 1, j + 2) * e(i + 2, j + 1) for j in range(3)]
+           for i in range(3)]  # fmt: skip
     det = sum(m[..., 0, j] * cof[0][j] for j in range(3))
     adj = jnp.stack([jnp.stack([cof[j][i] for j in range(3)], axis=-1) for i in range(3)], axis=-2)
     return adj, det
