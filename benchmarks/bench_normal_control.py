@@ -144,15 +144,17 @@ def pose_table(args, cage, points, dtype, rng) -> None:
         options = tuple((k, opts.get(k, val)) for k, val in sc.options)
         label = "somigliana" + "".join(f" {k}={val}" for k, val in opts.items())
         variants.append((label, cj.Binding(sc.method, options, sc.cage, sc.points, sc.weights, sc.extra)))
-    rows, ref = [], None
+    rows, ref = [], {}
     for label, b in variants:
-        times = (best_time(pose, b, deformed), best_time(pose, b, many), best_time(grad, b, deformed))
-        ref = ref or times
-        rows.append({
-            "pose": label, "points": len(points), "pose ms": 1e3 * times[0], "vs mvc": times[0] / ref[0],
-            f"x{batch} ms": 1e3 * times[1], f"x{batch} vs mvc": times[1] / ref[1], "grad ms": 1e3 * times[2],
-            "grad vs mvc": times[2] / ref[2],
-        })  # fmt: skip
+        row = {"pose": label, "points": len(points)}
+        # --smoke: one pose per variant only (each function compiles once per variant)
+        for name, fn, arg in [("pose", pose, deformed), (f"x{batch}", pose, many), ("grad", grad, deformed)]:
+            if args.smoke and name != "pose":
+                continue
+            seconds = best_time(fn, b, arg)
+            ref.setdefault(name, seconds)
+            row.update({f"{name} ms": 1e3 * seconds, f"{name} vs mvc": seconds / ref[name]})
+        rows.append(row)
     print()
     print_table(rows)
 
