@@ -28,11 +28,12 @@ class BindingError(ValueError):
     """A binding that does not fit the cage or points it is used with, or a bad binding file."""
 
 
-def linear_pose(binding: Binding, deformed_vertices: Float[Array, "c 3"]) -> Float[Array, "n 3"]:
-    """`V' = W^T C'` (Eq. 2 of Ströter et al. 2024)."""
+def linear_pose(binding: Binding, deformed_vertices: Float[Array, "*batch c 3"]) -> Float[Array, "*batch n 3"]:
+    """`V' = W^T C'` (Eq. 2 of Ströter et al. 2024); a batch of cages is one stacked product,
+    which reads the weights once (faster than a vmap)."""
     weights = binding.weights
     dtype = jnp.result_type(weights.dtype, deformed_vertices.dtype)
-    return weights.astype(dtype) @ deformed_vertices.astype(dtype)
+    return jnp.einsum("nc,...cd->...nd", weights.astype(dtype), deformed_vertices.astype(dtype))
 
 
 class Binding(eqx.Module):
@@ -70,13 +71,9 @@ class Binding(eqx.Module):
         if not jnp.issubdtype(deformed.dtype, jnp.floating):
             deformed = deformed.astype(self.weights.dtype)
         pose = get_method(self.method).pose
-        if pose is None and deformed.ndim > 2:
-            # one (n, c) x (c, batch * 3) product reads the weights once (faster than a vmap)
-            dtype = jnp.result_type(self.weights.dtype, deformed.dtype)
-            flat = deformed.reshape(-1, c, 3).astype(dtype)
-            out = jnp.einsum("nc,bcd->bnd", self.weights.astype(dtype), flat)
-            return out.reshape(*deformed.shape[:-2], self.n_points, 3)
-        fn = functools.partial(pose or linear_pose, self)
+        if pose is None:
+            return linear_pose(self, deformed)  # handles batch dimensions itself
+        fn = functools.partial(pose, self)
         for _ in range(deformed.ndim - 2):
             fn = jax.vmap(fn)
         return fn(deformed)
