@@ -19,6 +19,9 @@ from ._cage import Cage as Cage
 from ._cage import CageError as CageError
 from ._cage import orient_faces as orient_faces
 from ._cage import validate_cage as validate_cage
+from ._errors import CagejaxError as CagejaxError
+from ._errors import OptionError as OptionError
+from ._errors import SolverError as SolverError
 from ._io import Mesh as Mesh
 from ._io import MeshFormatError as MeshFormatError
 from ._io import load_cage as load_cage

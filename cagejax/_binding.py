@@ -16,6 +16,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._cage import Cage, CageError
+from ._errors import CagejaxError
 from ._progress import progress_bar
 from ._registry import Method, get_method
 
@@ -24,7 +25,7 @@ BINDING_FORMAT_VERSION = 1
 DEFAULT_CHUNK_SIZE = 8192
 
 
-class BindingError(ValueError):
+class BindingError(CagejaxError):
     """A binding that does not fit the cage or points it is used with, or a bad binding file."""
 
 

@@ -11,8 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from ._errors import CagejaxError
 
-class CageError(ValueError):
+
+class CageError(CagejaxError):
     """A cage that is not a closed, consistently outward-oriented, manifold polygon mesh."""
 
 

@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from ._cage import Cage, CageError, orient_faces
+from ._errors import CagejaxError
 
 
-class MeshFormatError(ValueError):
+class MeshFormatError(CagejaxError):
     """A mesh file that cannot be read as a polygon mesh."""
 
 

@@ -15,15 +15,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse as sp
 import scipy.linalg as sla
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ._errors import SolverError
 from ._progress import progress_bar
 from .embedding import lu_solve_columns
 
 
-class QPError(RuntimeError):
+class QPError(SolverError):
     """The box-constrained QP solver did not converge."""
 
 

@@ -30,9 +30,10 @@ import scipy.sparse.linalg as spla
 from jaxtyping import Array, ArrayLike, Float
 
 from ._cage import Cage
+from ._errors import CagejaxError
 
 
-class EmbeddingError(ValueError):
+class EmbeddingError(CagejaxError):
     """A tet mesh that does not embed the cage, or points that are not inside it."""
 
 
@@ -841,7 +842,7 @@ def save_tet_mesh(path: str | os.PathLike, V: Float[ArrayLike, "m 3"], T: ArrayL
     path.write_text("\n".join(lines) + "\n")
 
 
-class TetMeshFormatError(ValueError):
+class TetMeshFormatError(CagejaxError):
     """A tet mesh file that cannot be parsed."""
 
 

@@ -30,6 +30,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._admm import ADMMConfig, ADMMReport, TVProblem, host_solver, solve_tv
 from .._cage import Cage
+from .._errors import CagejaxError
 from .._progress import solver_progress
 from .._registry import Method, MethodProperties, register
 
@@ -40,7 +41,7 @@ NORMALIZED_RADIUS = 250.0  # DataSetup.cpp normalize_sample_points
 BOX_WEIGHT_SCALE = 0.1  # box_weight = BOX_WEIGHT_SCALE * mean diag(G^T G), see prepare_lbc
 
 
-class LBCError(ValueError):
+class LBCError(CagejaxError):
     """Bad input for local barycentric coordinates (mesh, boundary conditions or options)."""
 
 

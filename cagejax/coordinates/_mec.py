@@ -23,7 +23,17 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
-from .._numerics import bbox_diagonal, default_rel_eps, floating_dtype, safe_div, safe_sqrt, soa, vcross, vdot, vsub
+from .._numerics import (
+    bbox_diagonal,
+    default_rel_eps,
+    floating_dtype,
+    safe_div,
+    safe_sqrt,
+    soa,
+    vcross,
+    vdot,
+    vsub,
+)
 from .._registry import Method, MethodProperties, register
 from ._newton import NewtonConfig, newton_solve
 

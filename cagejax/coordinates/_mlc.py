@@ -21,7 +21,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
-from .._numerics import angle_from_sin_cos, default_rel_eps, floating_dtype, plane_rel_eps, safe_div, safe_sqrt, vdot
+from .._numerics import (
+    angle_from_sin_cos,
+    default_rel_eps,
+    floating_dtype,
+    plane_rel_eps,
+    safe_div,
+    safe_sqrt,
+    vdot,
+)
 from .._registry import Method, MethodProperties, register
 from ._mec import check_converged, dummy_directions
 from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame

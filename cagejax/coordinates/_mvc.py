@@ -13,7 +13,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
-from .._registry import Method, MethodProperties, register
 from .._numerics import (
     angle_from_sin_cos,
     bbox_diagonal,
@@ -27,6 +26,7 @@ from .._numerics import (
     vdot,
     vsub,
 )
+from .._registry import Method, MethodProperties, register
 
 
 class TriangleSet:

@@ -23,6 +23,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
+from .._errors import CagejaxError
 from .._numerics import (
     angle_from_sin_cos,
     bbox_diagonal,
@@ -41,7 +42,7 @@ from .._registry import Method, MethodProperties, register
 DEFAULT_PLANARITY_TOL = 1e-6
 
 
-class NonPlanarFaceError(ValueError):
+class NonPlanarFaceError(CagejaxError):
     """A polygon face whose vertices do not lie in one plane (SBC needs planar faces)."""
 
 
