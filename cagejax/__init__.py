@@ -24,6 +24,7 @@ from ._errors import OptionError as OptionError
 from ._errors import SolverError as SolverError
 from ._io import Mesh as Mesh
 from ._io import MeshFormatError as MeshFormatError
+from ._io import OutputPathError as OutputPathError
 from ._io import load_cage as load_cage
 from ._io import load_mesh as load_mesh
 from ._io import save_cage as save_cage
@@ -35,6 +36,7 @@ from ._lbs import stack_transforms as stack_transforms
 from ._lbs import translation_transforms as translation_transforms
 from ._registry import Method as Method
 from ._registry import MethodProperties as MethodProperties
+from ._registry import Option as Option
 from ._registry import get_method as get_method
 from ._registry import methods as methods
 from ._registry import register as register

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import numbers
 import os
 from pathlib import Path
 from typing import Any
@@ -15,13 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._cage import Cage, CageError
-from ._errors import CagejaxError
+from ._cage import Cage, CageError, array_fingerprint, float64_fingerprint
+from ._errors import CagejaxError, OptionError, SolverError
+from ._io import atomic_output
 from ._progress import progress_bar
 from ._registry import Method, get_method
 
 BINDING_FORMAT = "cagejax-binding"
-BINDING_FORMAT_VERSION = 1
+BINDING_FORMAT_VERSION = 2  # 2: dtype-independent fingerprints of the cage and points (1 still loads)
 DEFAULT_CHUNK_SIZE = 8192
 
 
@@ -80,24 +82,47 @@ class Binding(eqx.Module):
         return fn(deformed)
 
     def check_cage(self, cage: Cage) -> None:
-        """Raise `BindingError` unless `cage` is the rest cage this binding was computed for."""
+        """Raise `BindingError` unless `cage` is the rest cage this binding was computed for
+        (compared by `Cage.fingerprint`, which does not depend on the dtype)."""
         if cage.n_vertices != self.cage.n_vertices or cage.fingerprint() != self.cage.fingerprint():
             raise BindingError(
                 "the cage does not match this binding's rest cage "
                 f"({cage.n_vertices} vs {self.cage.n_vertices} vertices, fingerprint differs)"
             )
 
+    def points_fingerprint(self) -> str:
+        """SHA-256 of the bound points rounded to float32 (the same for float32 and float64)."""
+        return array_fingerprint(self.points)
+
+    def check_points(self, points: Float[ArrayLike, "n 3"]) -> None:
+        """Raise `BindingError` unless `points` are the points this binding was computed for
+        (compared by fingerprint, independent of the dtype; the message gives how far they are)."""
+        p = np.asarray(points, dtype=np.float64)
+        if p.shape != tuple(self.points.shape):
+            raise BindingError(f"the binding has {self.n_points} points, got points of shape {p.shape}")
+        if array_fingerprint(p) != self.points_fingerprint():
+            dev = np.linalg.norm(p - np.asarray(self.points, dtype=np.float64), axis=1)
+            diag = max(self.cage.diagonal(), np.finfo(np.float64).tiny)
+            raise BindingError(
+                f"the points are not the ones this binding was made for: {int(np.sum(dev > 0))} of {len(p)} "
+                f"differ, by up to {dev.max() / diag:.3g} of the cage diagonal (points fingerprint differs)"
+            )
+
     def save(self, path: str | os.PathLike) -> None:
-        """Write the binding to an `.npz` file with its method, options and rest cage."""
+        """Write the binding to an `.npz` file with its method, options, rest cage and the
+        fingerprints of the cage and points. The file is written atomically: to a temporary
+        file in the same folder, renamed over `path` only when complete."""
+        weights = np.asarray(self.weights)
         meta = {
             "format": BINDING_FORMAT,
             "version": BINDING_FORMAT_VERSION,
             "method": self.method,
             "options": dict(self.options),
             "cage_fingerprint": self.cage.fingerprint(),
+            "points_fingerprint": self.points_fingerprint(),
             "n_points": self.n_points,
             "n_cage_vertices": self.cage.n_vertices,
-            "weights_dtype": str(self.weights.dtype),
+            "weights_dtype": str(weights.dtype),
         }
         arrays = {
             "meta": np.array(json.dumps(meta)),
@@ -105,60 +130,191 @@ class Binding(eqx.Module):
             "cage_triangles": np.asarray(self.cage.triangles),
             "cage_quads": np.asarray(self.cage.quads),
             "points": np.asarray(self.points),
-            "weights": np.asarray(self.weights),
+            "weights": weights,
         }
         for name, value in self.extra.items():
             arrays[f"extra__{name}"] = np.asarray(value)
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "wb") as f:  # keep the exact name (np.savez would append .npz)
+        with atomic_output(path) as tmp, open(tmp, "wb") as f:  # exact name (np.savez would add .npz)
             np.savez_compressed(f, **arrays)
 
 
-def load_binding(path: str | os.PathLike, cage: Cage | None = None) -> Binding:
-    """Read a binding written by `Binding.save`. With `cage`, check it is the rest cage."""
+_REQUIRED_MEMBERS = ("meta", "cage_vertices", "cage_triangles", "cage_quads", "points", "weights")
+
+
+def _read_members(path: Path) -> dict[str, np.ndarray]:
+    """Every member of an `.npz` file, decompressed now (so corruption shows here)."""
+    with open(path, "rb") as fh:
+        try:
+            data = np.load(fh, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise BindingError(f"{path}: not a cagejax binding file (not an .npz archive)")
+            with data:
+                return {k: np.asarray(data[k]) for k in data.files}
+        except BindingError:
+            raise
+        except Exception as err:  # zipfile, zlib and format errors come in many types
+            kind = type(err).__name__
+            raise BindingError(f"{path}: not a cagejax binding file or corrupted ({kind}: {err})") from None
+
+
+def _check_meta(path: Path, members: dict[str, np.ndarray]) -> dict[str, Any]:
+    try:
+        meta = json.loads(str(members["meta"][()]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise BindingError(f"{path}: not a cagejax binding file (no readable metadata: {err})") from None
+    if not isinstance(meta, dict) or meta.get("format") != BINDING_FORMAT:
+        raise BindingError(f"{path}: not a cagejax binding file")
+    version = meta.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise BindingError(f"{path}: bad binding format version {version!r}")
+    if version > BINDING_FORMAT_VERSION:
+        raise BindingError(f"{path}: binding format version {version} is newer than this cagejax")
+    expected = {"method": str, "options": dict, "cage_fingerprint": str, "n_points": int, "n_cage_vertices": int,
+                "weights_dtype": str}  # fmt: skip
+    if version >= 2:
+        expected["points_fingerprint"] = str
+    for key, kind in expected.items():
+        value = meta.get(key)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise BindingError(f"{path}: metadata field {key!r} is missing or not a {kind.__name__} ({value!r})")
+    missing = [k for k in _REQUIRED_MEMBERS if k not in members]
+    if missing:
+        raise BindingError(f"{path}: binding file lacks the arrays {missing}")
+    try:
+        method = get_method(meta["method"])
+    except OptionError as err:
+        raise BindingError(f"{path}: {err}") from None
+    for name, value in meta["options"].items():
+        if name not in method.options:
+            raise BindingError(f"{path}: option {name!r} is not an option of method {method.name!r}")
+        option = method.options[name]
+        if option.type in (bool, int, float, str):
+            try:
+                option.convert(name, value, method.name)
+            except OptionError as err:
+                raise BindingError(f"{path}: stored {err}") from None
+    return meta
+
+
+def _check_array(path: Path, name: str, a: np.ndarray, ndim: int, width: int | None, kind: str) -> None:
+    if a.ndim != ndim or (width is not None and a.shape[-1] != width):
+        shape = "(" + ", ".join(["n"] * (ndim - 1) + [str(width) if width is not None else "m"]) + ")"
+        raise BindingError(f"{path}: array {name!r} has shape {a.shape}, expected {shape}")
+    if kind == "float":
+        if not np.issubdtype(a.dtype, np.floating):
+            raise BindingError(f"{path}: array {name!r} has dtype {a.dtype}, expected floating point")
+        if not np.all(np.isfinite(a)):
+            bad = np.flatnonzero(~np.isfinite(a.reshape(len(a), -1)).all(axis=1)) if a.ndim else []
+            raise BindingError(f"{path}: array {name!r} contains NaN or Inf (rows {list(bad[:10])})")
+    elif not np.issubdtype(a.dtype, np.integer):
+        raise BindingError(f"{path}: array {name!r} has dtype {a.dtype}, expected integers")
+
+
+def load_binding(
+    path: str | os.PathLike,
+    cage: Cage | None = None,
+    points: Float[ArrayLike, "n 3"] | None = None,
+) -> Binding:
+    """Read a binding written by `Binding.save`, validating everything in it (metadata, array
+    shapes and dtypes, finite values, fingerprints of the stored cage and points, that it can
+    pose); `BindingError` names the problem. With `cage` (resp. `points`), also check that it
+    is the rest cage (resp. the points) the binding was made for."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"no such binding file: {path}")
+        raise BindingError(f"no such binding file: {path}")
+    if path.is_dir():
+        raise BindingError(f"{path}: is a folder, not a binding file")
+    members = _read_members(path)
+    meta = _check_meta(path, members)
+    cv, ct, cq = members["cage_vertices"], members["cage_triangles"], members["cage_quads"]
+    pts, weights = members["points"], members["weights"]
+    _check_array(path, "cage_vertices", cv, 2, 3, "float")
+    _check_array(path, "cage_triangles", ct, 2, 3, "int")
+    _check_array(path, "cage_quads", cq, 2, 4, "int")
+    _check_array(path, "points", pts, 2, 3, "float")
+    _check_array(path, "weights", weights, 2, None, "float")
+    extra_np = {k[len("extra__") :]: v for k, v in members.items() if k.startswith("extra__")}
+    for name, value in extra_np.items():
+        if np.issubdtype(value.dtype, np.floating) and not np.all(np.isfinite(value)):
+            raise BindingError(f"{path}: array 'extra__{name}' contains NaN or Inf")
+        if not (np.issubdtype(value.dtype, np.number) or value.dtype == bool):
+            raise BindingError(f"{path}: array 'extra__{name}' has dtype {value.dtype}, expected numbers")
+    if str(weights.dtype) != meta["weights_dtype"]:
+        raise BindingError(f"{path}: weights have dtype {weights.dtype}, the metadata says {meta['weights_dtype']}")
+    n, c = len(pts), len(cv)
+    if meta["n_points"] != n or len(weights) != n:
+        raise BindingError(
+            f"{path}: inconsistent point counts: metadata {meta['n_points']}, points {n}, weights {len(weights)}"
+        )
+    n_handles = len(extra_np["handles"]) if "handles" in extra_np else 0
+    if meta["n_cage_vertices"] != c or weights.shape[1] != c + n_handles:
+        raise BindingError(
+            f"{path}: inconsistent cage sizes: metadata {meta['n_cage_vertices']} vertices, cage {c}, "
+            f"weights {weights.shape[1]} columns"
+        )
+    method = get_method(meta["method"])
+    if method.properties.pointwise:
+        for name, value in extra_np.items():
+            if value.ndim == 0 or len(value) != n:
+                raise BindingError(f"{path}: array 'extra__{name}' has {value.shape[:1]} rows, expected {n}")
     try:
-        data = np.load(path, allow_pickle=False)
-        meta = json.loads(str(data["meta"]))
-    except Exception as err:
-        raise BindingError(f"{path}: not a cagejax binding file ({err})") from err
-    if meta.get("format") != BINDING_FORMAT:
-        raise BindingError(f"{path}: not a cagejax binding file")
-    if meta.get("version", 0) > BINDING_FORMAT_VERSION:
-        raise BindingError(f"{path}: binding format version {meta['version']} is newer than this cagejax")
-    get_method(meta["method"])
-    rest = Cage(data["cage_vertices"], data["cage_triangles"], data["cage_quads"], validate=False)
-    if rest.fingerprint() != meta["cage_fingerprint"]:
+        rest = Cage(cv, ct, cq, validate=True)
+    except CageError as err:
+        raise BindingError(f"{path}: the stored rest cage is not valid ({err})") from None
+    stored = float64_fingerprint(cv, ct, cq) if meta["version"] == 1 else rest.fingerprint()
+    if stored != meta["cage_fingerprint"]:
         raise BindingError(f"{path}: stored rest cage does not match its fingerprint (corrupt file)")
-    extra = {k[len("extra__") :]: jnp.asarray(data[k]) for k in data.files if k.startswith("extra__")}
+    if meta["version"] >= 2 and array_fingerprint(pts) != meta["points_fingerprint"]:
+        raise BindingError(f"{path}: stored points do not match their fingerprint (corrupt file)")
     binding = Binding(
         method=meta["method"],
         options=tuple(sorted(meta["options"].items())),
         cage=rest,
-        points=jnp.asarray(data["points"]),
-        weights=jnp.asarray(data["weights"]),
-        extra=extra,
+        points=jnp.asarray(pts),
+        weights=jnp.asarray(weights),
+        extra={k: jnp.asarray(v) for k, v in extra_np.items()},
     )
+    try:  # shapes only: missing or malformed method arrays show here, not at the first pose
+        posed = jax.eval_shape(binding.deform, rest.vertices)
+    except Exception as err:  # noqa: BLE001 - any failure to trace the pose means a malformed file
+        raise BindingError(f"{path}: cannot pose with this binding ({type(err).__name__}: {err})") from None
+    if posed.shape != (n, 3):
+        raise BindingError(f"{path}: posing gives shape {posed.shape}, expected {(n, 3)}")
     if cage is not None:
         binding.check_cage(cage)
+    if points is not None:
+        binding.check_points(points)
     return binding
 
 
 def _check_points(points) -> np.ndarray | Array:
     if isinstance(points, jax.core.Tracer):
         return points
-    p = np.asarray(points)
+    try:
+        p = np.asarray(points)
+    except (TypeError, ValueError) as err:
+        raise BindingError(f"points must be an (n, 3) array of numbers ({err})") from None
     if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"points must have shape (n, 3), got {p.shape}")
-    if not np.issubdtype(p.dtype, np.number) or np.issubdtype(p.dtype, np.complexfloating):
-        raise ValueError(f"points must be real numbers, got dtype {p.dtype}")
+        raise BindingError(f"points must have shape (n, 3), got {p.shape}")
+    if p.dtype == bool or not np.issubdtype(p.dtype, np.number) or np.issubdtype(p.dtype, np.complexfloating):
+        raise BindingError(f"points must be real numbers, got dtype {p.dtype}")
     if not np.all(np.isfinite(p)):
         bad = np.flatnonzero(~np.all(np.isfinite(p), axis=1))
-        raise ValueError(f"points contain NaN or Inf (points {bad[:10].tolist()})")
+        raise BindingError(f"points contain NaN or Inf (points {bad[:10].tolist()})")
     return p
+
+
+def _check_dtype(dtype):
+    """`None` or a floating dtype for the stored coordinates (`OptionError` otherwise)."""
+    if dtype is None:
+        return None
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        raise OptionError(f"dtype must be a floating dtype such as 'float32' or 'float64', got {dtype!r}") from None
+    if not np.issubdtype(dt, np.floating) or dt.itemsize < 4:
+        raise OptionError(f"dtype must be 'float32' or 'float64' (coordinates are real numbers), got {dtype!r}")
+    return dt
 
 
 def _as_cage(cage) -> Cage:
@@ -166,7 +322,7 @@ def _as_cage(cage) -> Cage:
         return cage
     if isinstance(cage, tuple) and len(cage) in (2, 3):
         return Cage(*cage)
-    raise TypeError(f"expected a Cage or a (vertices, triangles[, quads]) tuple, got {type(cage).__name__}")
+    raise CageError(f"expected a Cage or a (vertices, triangles[, quads]) tuple, got {type(cage).__name__}")
 
 
 def _json_safe(value):
@@ -258,15 +414,14 @@ def bind(
     so it is differentiable with respect to the points and the rest cage for pointwise methods.
     """
     m = get_method(method)
-    unknown = set(options) - set(m.options)
-    if unknown:
-        allowed = ", ".join(sorted(m.options)) or "none"
-        raise TypeError(f"unknown option(s) {sorted(unknown)} for method {method!r}; allowed: {allowed}")
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+    options = m.check_options(options)
+    dtype = _check_dtype(dtype)
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, numbers.Integral) or chunk_size < 1:
+        raise OptionError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    if progress is not None and not isinstance(progress, bool):
+        raise OptionError(f"progress must be True, False or None, got {progress!r}")
     cage = _as_cage(cage)
     checked = _check_points(points)
-    options = {**m.options, **options}
     traced = isinstance(checked, jax.core.Tracer) or any(
         isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(cage)
     )
@@ -285,7 +440,8 @@ def bind(
         out = {k: v.astype(dtype) if jnp.issubdtype(v.dtype, jnp.floating) else v for k, v in out.items()}
     weights = out.pop("weights")
     if not traced and not bool(jnp.all(jnp.isfinite(weights))):
-        raise FloatingPointError(f"method {method!r} produced non-finite coordinates")
+        bad = np.flatnonzero(~np.all(np.isfinite(np.asarray(weights)), axis=1))
+        raise SolverError(f"method {method!r} produced non-finite coordinates (points {bad[:10].tolist()})")
     return Binding(
         method=method,
         options=tuple(sorted((k, _json_safe(v)) for k, v in options.items())),

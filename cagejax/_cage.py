@@ -88,13 +88,18 @@ class Cage(eqx.Module):
         return Cage(vertices, self.triangles, self.quads, validate=False)
 
     def fingerprint(self) -> str:
-        """SHA-256 of the float64 vertices and the connectivity: identifies a rest cage."""
-        h = hashlib.sha256()
-        h.update(np.ascontiguousarray(np.asarray(self.vertices, dtype=np.float64)).tobytes())
+        """SHA-256 of the vertices rounded to float32 and the connectivity: identifies a rest
+        cage whatever its dtype (a float32 copy of a float64 cage has the same fingerprint)."""
+        h = hashlib.sha256(b"cage-f32|")
+        h.update(array_fingerprint(self.vertices).encode())
         h.update(np.ascontiguousarray(np.asarray(self.triangles, dtype=np.int64)).tobytes())
         h.update(b"|")
         h.update(np.ascontiguousarray(np.asarray(self.quads, dtype=np.int64)).tobytes())
         return h.hexdigest()
+
+    def float64_fingerprint(self) -> str:
+        """SHA-256 of the float64 vertices and the connectivity (format 1 binding files)."""
+        return float64_fingerprint(self.vertices, self.triangles, self.quads)
 
     def volume(self) -> float:
         """Signed volume enclosed (positive for outward orientation)."""
@@ -104,6 +109,26 @@ class Cage(eqx.Module):
         """Length of the bounding-box diagonal, the scale of every tolerance."""
         v = np.asarray(self.vertices)
         return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+
+
+def float64_fingerprint(vertices, triangles, quads) -> str:
+    """The fingerprint of format 1 binding files: SHA-256 of float64 vertices and int64 faces."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(np.asarray(vertices, dtype=np.float64)).tobytes())
+    h.update(np.ascontiguousarray(np.asarray(triangles, dtype=np.int64)).tobytes())
+    h.update(b"|")
+    h.update(np.ascontiguousarray(np.asarray(quads, dtype=np.int64)).tobytes())
+    return h.hexdigest()
+
+
+def array_fingerprint(values) -> str:
+    """SHA-256 of a float array rounded to float32 (little-endian, C order) and its shape: the
+    same for the float32 and float64 versions of the same data."""
+    a = np.ascontiguousarray(np.asarray(values, dtype=np.float64).astype("<f4"))
+    a = np.where(a == 0, np.float32(0), a)  # -0.0 and 0.0 alike
+    h = hashlib.sha256(str(a.shape).encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:

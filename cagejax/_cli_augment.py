@@ -10,18 +10,28 @@ from pathlib import Path
 def _cmd_augment(args) -> int:
     import jax
 
-    from . import bind, load_cage, load_mesh
-    from ._cli_core import _parse_options
+    from . import OptionError, bind, load_cage, load_mesh
+    from ._cli_core import parse_method_options
+    from ._io import check_output_path
     from .augment import KINDS, write_augmented
 
     if args.n < 1:
-        raise ValueError(f"-n must be a positive integer, got {args.n}")
+        raise OptionError(f"-n must be a positive integer, got {args.n}")
+    if args.batch_size < 1:
+        raise OptionError(f"--batch-size must be a positive integer, got {args.batch_size}")
+    if not args.magnitude >= 0 or args.magnitude == float("inf"):
+        raise OptionError(f"--magnitude must be a non-negative number, got {args.magnitude}")
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip()) if args.kinds else KINDS
+    unknown = sorted(set(kinds) - set(KINDS))
+    if unknown or not kinds:
+        raise OptionError(f"--kinds: unknown kind(s) {unknown}; choose from {', '.join(KINDS)}")
+    check_output_path(args.output, folder=True)
+    options = parse_method_options(args.method, args.option)
     mesh = load_mesh(args.model)
     cage = load_cage(args.cage, fix_orientation=args.fix_orientation)
     start = time.perf_counter()
     binding = bind(mesh.vertices, cage, method=args.method, progress=False if args.no_progress else None,
-                   **_parse_options(args.option))
+                   **options)
     print(f"bound {mesh.vertices.shape[0]} points with {args.method} in {time.perf_counter() - start:.2f} s",
           file=sys.stderr)
     suffix = Path(args.model).suffix.lower()

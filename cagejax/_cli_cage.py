@@ -37,13 +37,25 @@ def _format(value) -> str:
 
 
 def run(args) -> int:
-    from . import load_mesh, save_cage
+    from . import OptionError, load_mesh, save_cage
+    from ._io import check_output_path, write_text_atomic
     from .cages import generate, quality
 
     def say(msg: str) -> None:
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
+    if args.vertices < 4:
+        raise OptionError(f"--vertices must be at least 4, got {args.vertices}")
+    if args.resolution is not None and args.resolution < 2:
+        raise OptionError(f"--resolution must be at least 2 cells, got {args.resolution}")
+    if args.scale < 0 or args.tighten < 0:
+        raise OptionError(f"--scale and --tighten must be >= 0, got {args.scale} and {args.tighten}")
+    if args.offset is not None and not args.offset > 0:
+        raise OptionError(f"--offset must be a positive distance, got {args.offset}")
+    check_output_path(args.output)
+    if args.json:
+        check_output_path(args.json)
     mesh = load_mesh(args.model)
     say(f"model {args.model}: {len(mesh.vertices)} vertices, {len(mesh.faces)} triangles")
     start = time.perf_counter()
@@ -69,6 +81,5 @@ def run(args) -> int:
     for key, value in report.items():
         print(f"{key.ljust(width)}  {_format(value)}")
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(report, fh, indent=2)
+        write_text_atomic(args.json, json.dumps(report, indent=2))
     return 0 if report["enclosed"] and report["self_intersections"] == 0 else 1

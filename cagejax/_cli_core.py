@@ -10,35 +10,31 @@ from pathlib import Path
 import numpy as np
 
 
-def _parse_value(text: str):
-    lowered = text.lower()
-    if lowered in ("none", "null"):
-        return None
-    if lowered in ("true", "false"):
-        return lowered == "true"
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
+def parse_method_options(method: str, pairs: list[str] | None) -> dict:
+    """`-O KEY=VALUE` options of `method`, each parsed by its declared type (`OptionError`
+    naming the option, the value and what is allowed). Also checks that `method` exists."""
+    from . import OptionError, get_method
 
-
-def _parse_options(pairs: list[str] | None) -> dict:
-    options = {}
+    m = get_method(method)
+    texts = {}
     for pair in pairs or []:
         if "=" not in pair:
-            raise ValueError(f"--option expects KEY=VALUE, got {pair!r}")
+            raise OptionError(f"--option expects KEY=VALUE, got {pair!r}")
         key, value = pair.split("=", 1)
-        options[key.strip().replace("-", "_")] = _parse_value(value.strip())
-    return options
+        texts[key.strip().replace("-", "_")] = value
+    return m.parse_options(texts)
 
 
-def _add_bind_arguments(p):
-    p.add_argument("--method", "-m", default="mvc", help="coordinate type (see `cagejax methods`)")
+def _parse_options(pairs: list[str] | None, method: str = "mvc") -> dict:
+    return parse_method_options(method, pairs)
+
+
+def _add_bind_arguments(p, *, default_method: str | None = "mvc"):
+    p.add_argument("--method", "-m", default=default_method, help="coordinate type (see `cagejax methods`)")
     p.add_argument(
-        "--option", "-O", action="append", metavar="KEY=VALUE", help="method option (repeatable)"
-    )
+        "--option", "-O", action="append", metavar="KEY=VALUE",
+        help="method option, parsed by its declared type (repeatable; see `cagejax methods`)",
+    )  # fmt: skip
     p.add_argument("--fix-orientation", action="store_true", help="re-orient the cage's faces outward")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -51,10 +47,9 @@ def _load_rest(args):
     return mesh, cage
 
 
-def _bind(args, mesh, cage):
+def _bind(args, mesh, cage, options):
     from . import bind
 
-    options = _parse_options(args.option)
     start = time.perf_counter()
     binding = bind(
         mesh.vertices, cage, method=args.method, progress=False if args.no_progress else None, **options
@@ -93,27 +88,33 @@ def _cmd_methods(args) -> int:
     print()
     for r in rows:
         print(f"{r['name']:>12}: {r['summary']} [{r['reference']}]")
+        options = ", ".join(f"{k}={v['default']}" for k, v in r["options"].items())
+        print(f"{'':>12}  options (-O KEY=VALUE): {options or 'none'}")
+    print("\nallowed option values: cagejax methods --json")
     return 0
 
 
 def _cmd_bind(args) -> int:
+    from ._io import check_output_path
+
+    check_output_path(args.output)
+    options = parse_method_options(args.method, args.option)
     mesh, cage = _load_rest(args)
-    binding = _bind(args, mesh, cage)
+    binding = _bind(args, mesh, cage, options)
     binding.save(args.output)
     print(f"wrote {args.output}", file=sys.stderr)
     return 0
 
 
 def _load_deformed(path, rest):
+    from . import CageError
     from ._io import _read_polygons, _split_faces
 
     vertices, faces = _read_polygons(path)
     if vertices.shape != tuple(rest.vertices.shape):
-        raise ValueError(
+        raise CageError(
             f"{path}: deformed cage has {vertices.shape[0]} vertices, the rest cage has {rest.n_vertices}"
         )
-    if not np.all(np.isfinite(vertices)):
-        raise ValueError(f"{path}: deformed cage vertices contain NaN or Inf")
     tris, quads = _split_faces(faces, path, keep_quads=True)
     same = (
         tris.shape == tuple(rest.triangles.shape)
@@ -126,22 +127,49 @@ def _load_deformed(path, rest):
     return vertices
 
 
-def _cmd_deform(args) -> int:
-    from . import load_binding, save_mesh
+def _check_against_binding(args, binding) -> None:
+    """`--method` and `-O` given with `--binding` must agree with how the binding was made."""
+    from . import BindingError
 
+    if args.method is not None and args.method != binding.method:
+        raise BindingError(
+            f"--method {args.method} contradicts the binding {args.binding}, made with {binding.method} "
+            "(leave out --method, or bind again)"
+        )
+    stored = binding.options_dict
+    for key, value in parse_method_options(binding.method, args.option).items():
+        if stored.get(key) != value:
+            raise BindingError(
+                f"-O {key}={value} contradicts the binding {args.binding}, made with {key}={stored.get(key)!r} "
+                "(leave out -O, or bind again)"
+            )
+
+
+def _cmd_deform(args) -> int:
+    from . import BindingError, SolverError, load_binding, save_mesh
+    from ._io import check_output_path
+
+    check_output_path(args.output)
+    if args.binding is None:
+        args.method = args.method or "mvc"
+        options = parse_method_options(args.method, args.option)
     mesh, cage = _load_rest(args)
     deformed = _load_deformed(args.deformed_cage, cage)
     if args.binding:
         binding = load_binding(args.binding, cage=cage)
+        _check_against_binding(args, binding)
         if binding.n_points != mesh.vertices.shape[0]:
-            raise ValueError(
+            raise BindingError(
                 f"binding {args.binding} has {binding.n_points} points, the model has {mesh.vertices.shape[0]}"
             )
+        if not args.allow_other_points:
+            binding.check_points(mesh.vertices)
     else:
-        binding = _bind(args, mesh, cage)
+        binding = _bind(args, mesh, cage, options)
     out = np.asarray(binding.deform(deformed))
     if not np.all(np.isfinite(out)):
-        raise FloatingPointError("deformation produced non-finite vertices")
+        bad = np.flatnonzero(~np.all(np.isfinite(out), axis=1))
+        raise SolverError(f"deformation produced non-finite vertices (e.g. {bad[:10].tolist()})")
     save_mesh(args.output, out, mesh.faces)
     print(f"wrote {args.output}", file=sys.stderr)
     return 0
@@ -176,29 +204,32 @@ def demo_deformed_cage(rest_vertices: np.ndarray) -> np.ndarray:
 
 
 def _cmd_demo(args) -> int:
-    from . import bind, save_cage, save_mesh, shapes
+    from . import SolverError, bind, save_cage, save_mesh, shapes
+    from ._io import atomic_output, check_output_path
 
-    out_dir = Path(args.output)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = check_output_path(args.output, folder=True)
+    options = parse_method_options(args.method, args.option)  # before anything is computed or written
     mesh, cage = shapes.spot()
     deformed = demo_deformed_cage(np.asarray(cage.vertices))
     start = time.perf_counter()
-    binding = bind(mesh.vertices, cage, method=args.method, **_parse_options(args.option))
+    binding = bind(mesh.vertices, cage, method=args.method, **options)
     bind_s = time.perf_counter() - start
     posed = np.asarray(binding.deform(deformed))
     if not np.all(np.isfinite(posed)):
-        raise FloatingPointError("deformation produced non-finite vertices")
+        raise SolverError("deformation produced non-finite vertices")
     rest_err = float(np.abs(np.asarray(binding.deform(cage.vertices)) - mesh.vertices).max())
+    from .viz import render_deformation
+
+    out_dir.mkdir(parents=True, exist_ok=True)  # only now that everything is computed
     save_mesh(out_dir / "spot_deformed.obj", posed, mesh.faces)
     save_cage(out_dir / "spot_cage_deformed.obj", cage.with_vertices(deformed))
     binding.save(out_dir / f"spot_{args.method}.npz")
-    from .viz import render_deformation
-
     png = out_dir / "spot_deformation.png"
-    render_deformation(
-        mesh.vertices, mesh.faces, cage, posed, cage.with_vertices(deformed), png,
-        title=f"Spot deformed with {args.method} coordinates",
-    )  # fmt: skip
+    with atomic_output(png) as tmp:
+        render_deformation(
+            mesh.vertices, mesh.faces, cage, posed, cage.with_vertices(deformed), tmp,
+            title=f"Spot deformed with {args.method} coordinates",
+        )  # fmt: skip
     print(
         f"bound {len(mesh.vertices)} vertices to the {cage.n_vertices}-vertex cage with {args.method} "
         f"in {bind_s:.2f} s (rest pose reproduced to {rest_err:.1e})\n"
@@ -225,12 +256,15 @@ def register(sub) -> None:
     p.add_argument("cage", help="rest cage")
     p.add_argument("deformed_cage", help="deformed cage (same vertex count and order)")
     p.add_argument("-o", "--output", required=True, help="deformed model to write")
-    p.add_argument("--binding", "-b", help="reuse a binding file from `cagejax bind`")
-    _add_bind_arguments(p)
+    p.add_argument("--binding", "-b", help="reuse a binding file from `cagejax bind` (checked against the "
+                   "cage and the model's points; --method and -O must agree with it)")
+    p.add_argument("--allow-other-points", action="store_true",
+                   help="with --binding: pose even if the model's points differ from the bound ones")
+    _add_bind_arguments(p, default_method=None)
     p.set_defaults(func=_cmd_deform)
 
     p = sub.add_parser("demo", help="deform the bundled Spot model and render a picture")
     p.add_argument("-o", "--output", default="demo_out", help="output folder (default: demo_out)")
     p.add_argument("--method", "-m", default="mvc", help="coordinate type")
-    p.add_argument("--option", "-O", action="append", metavar="KEY=VALUE", help="method option")
+    p.add_argument("--option", "-O", action="append", metavar="KEY=VALUE", help="method option (repeatable)")
     p.set_defaults(func=_cmd_demo)

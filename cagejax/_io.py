@@ -3,8 +3,11 @@ rest through trimesh)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +19,66 @@ from ._errors import CagejaxError
 
 class MeshFormatError(CagejaxError):
     """A mesh file that cannot be read as a polygon mesh."""
+
+
+class OutputPathError(CagejaxError):
+    """An output path that cannot be written (a folder, a missing or read-only parent)."""
+
+
+def check_output_path(path: str | os.PathLike, *, folder: bool = False) -> Path:
+    """Check, before any work, that `path` can be written: not an existing folder (or, with
+    `folder`, not an existing file), its parent an existing writable folder or creatable (no
+    file in the way). Raises `OutputPathError`; creates nothing."""
+    path = Path(path)
+    if str(path) == "" or path.name in ("", ".", ".."):
+        raise OutputPathError(f"{str(path)!r} is not a file name")
+    if folder:
+        if path.exists() and not path.is_dir():
+            raise OutputPathError(f"{path}: exists and is not a folder")
+        target = path
+    else:
+        if path.is_dir():
+            raise OutputPathError(f"{path}: is a folder, expected a file name")
+        target = path.parent
+    probe = target.absolute()
+    while not probe.exists():  # the first existing ancestor must be a writable folder
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputPathError(f"{path}: cannot create a folder under {probe}, which is a file")
+    if probe == target.absolute() and not folder and path.exists() and not os.access(path, os.W_OK):
+        raise OutputPathError(f"{path}: file is not writable")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{path}: folder {probe} is not writable")
+    return path
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to `path` (same folder, same suffix); when the block ends
+    normally the temporary file replaces `path` in one `os.replace`. On any exception or an
+    interrupt (Ctrl-C) it is removed and an existing `path` is left untouched."""
+    path = Path(path)
+    check_output_path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes it private; give it the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write a text file atomically (`atomic_output`)."""
+    with atomic_output(path) as tmp:
+        tmp.write_text(text)
 
 
 @dataclass(frozen=True)
@@ -33,30 +96,55 @@ class Mesh:
         return self.faces
 
 
+_OBJ_KEYWORDS = {"v", "vt", "vn", "vp", "f", "l", "p", "o", "g", "s", "usemtl", "mtllib", "cstype", "deg",
+                 "curv", "surf", "parm", "end", "mg", "lod", "bevel", "c_interp", "d_interp", "shadow_obj",
+                 "trace_obj", "ctech", "stech", "bmat", "step", "curv2", "trim", "hole", "scrv", "sp", "con"}  # fmt: skip
+
+
 def _parse_obj(text: str, path) -> tuple[np.ndarray, list[list[int]]]:
-    vertices, faces = [], []
+    """Vertices and 0-based faces; errors quote the file's own (1-based) indices and line numbers."""
+    vertices, faces, face_lines, recognized = [], [], [], False
     for lineno, line in enumerate(text.splitlines(), start=1):
         parts = line.split()
-        if not parts:
+        if not parts or parts[0].startswith("#"):
             continue
+        if parts[0] not in _OBJ_KEYWORDS and not recognized:
+            raise MeshFormatError(f"{path}:{lineno}: not an OBJ file (unexpected {line.strip()[:40]!r})")
+        recognized = True
         if parts[0] == "v":
             try:
-                vertices.append([float(c) for c in parts[1:4]])
-            except ValueError as err:
-                raise MeshFormatError(f"{path}:{lineno}: bad vertex line {line!r}") from err
-            if len(vertices[-1]) != 3:
-                raise MeshFormatError(f"{path}:{lineno}: vertex needs 3 coordinates: {line!r}")
+                coords = [float(c) for c in parts[1:4]]
+            except ValueError:
+                raise MeshFormatError(f"{path}:{lineno}: bad vertex line {line.strip()!r}") from None
+            if len(coords) != 3:
+                raise MeshFormatError(f"{path}:{lineno}: vertex needs 3 coordinates: {line.strip()!r}")
+            vertices.append(coords)
         elif parts[0] == "f":
             face = []
             for token in parts[1:]:
                 try:
                     idx = int(token.split("/")[0])
-                except ValueError as err:
-                    raise MeshFormatError(f"{path}:{lineno}: bad face line {line!r}") from err
-                face.append(idx - 1 if idx > 0 else len(vertices) + idx)
+                except ValueError:
+                    raise MeshFormatError(f"{path}:{lineno}: bad face line {line.strip()!r}") from None
+                if idx == 0 or (idx < 0 and -idx > len(vertices)):  # relative indices count back from here
+                    raise MeshFormatError(
+                        f"{path}:{lineno}: face {len(faces) + 1} refers to vertex {idx}, but only "
+                        f"{len(vertices)} vertices are defined before this line"
+                    )
+                face.append((idx - 1 if idx > 0 else len(vertices) + idx, idx))
             if len(face) < 3:
-                raise MeshFormatError(f"{path}:{lineno}: face with fewer than 3 vertices")
+                raise MeshFormatError(f"{path}:{lineno}: face {len(faces) + 1} has fewer than 3 vertices")
             faces.append(face)
+            face_lines.append(lineno)
+    if not recognized:
+        raise MeshFormatError(f"{path}: not an OBJ file (no vertex or face lines)")
+    for k, (face, lineno) in enumerate(zip(faces, face_lines, strict=True), start=1):
+        for resolved, idx in face:
+            if resolved >= len(vertices):
+                raise MeshFormatError(
+                    f"{path}:{lineno}: face {k} refers to vertex {idx}, the file has {len(vertices)} vertices"
+                )
+    faces = [[resolved for resolved, _ in face] for face in faces]
     return np.asarray(vertices, dtype=np.float64).reshape(-1, 3), faces
 
 
@@ -88,9 +176,20 @@ def _read_polygons(path) -> tuple[np.ndarray, list[list[int]]]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such mesh file: {path}")
+    if path.is_dir():
+        raise MeshFormatError(f"{path}: is a folder, not a mesh file")
     suffix = path.suffix.lower()
     if suffix in (".obj", ".off"):
-        text = path.read_text(errors="replace")
+        kind = suffix[1:].upper()
+        data = path.read_bytes()
+        if not data.strip():
+            raise MeshFormatError(f"{path}: empty file, not an {kind} file")
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            text = None
+        if text is None or "\x00" in text:
+            raise MeshFormatError(f"{path}: binary data, not an {kind} file")
         vertices, faces = (_parse_obj if suffix == ".obj" else _parse_off)(text, path)
     else:
         import trimesh
@@ -103,9 +202,15 @@ def _read_polygons(path) -> tuple[np.ndarray, list[list[int]]]:
         faces = np.asarray(mesh.faces, dtype=np.int64).tolist()
     if len(vertices) == 0:
         raise MeshFormatError(f"{path}: no vertices")
-    for face in faces:
+    if not np.all(np.isfinite(vertices)):
+        bad = np.flatnonzero(~np.all(np.isfinite(vertices), axis=1)) + 1
+        raise MeshFormatError(f"{path}: vertices {bad[:10].tolist()} (1-based) are NaN or Inf")
+    for k, face in enumerate(faces, start=1):
         if min(face) < 0 or max(face) >= len(vertices):
-            raise MeshFormatError(f"{path}: face {face} refers to a missing vertex")
+            raise MeshFormatError(
+                f"{path}: face {k} refers to vertex {max(face) + 1 if max(face) >= len(vertices) else min(face) + 1} "
+                f"(1-based), the file has {len(vertices)} vertices"
+            )
     return vertices, faces
 
 
@@ -172,25 +277,25 @@ def save_mesh(path: str | os.PathLike, vertices, faces, quads=None) -> None:
     path = Path(path)
     vertices = np.asarray(vertices, dtype=np.float64)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (n, 3), got {vertices.shape}")
+        raise MeshFormatError(f"vertices must have shape (n, 3), got {vertices.shape}")
     if not np.all(np.isfinite(vertices)):
-        raise ValueError("vertices contain NaN or Inf; refusing to write them")
+        raise MeshFormatError("vertices contain NaN or Inf; refusing to write them")
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     quads = np.zeros((0, 4), dtype=np.int64) if quads is None else np.asarray(quads, dtype=np.int64).reshape(-1, 4)
     for block in (faces, quads):
         if block.size and (block.min() < 0 or block.max() >= len(vertices)):
-            raise ValueError("face indices out of range")
-    path.parent.mkdir(parents=True, exist_ok=True)
+            raise MeshFormatError("face indices out of range")
     suffix = path.suffix.lower()
-    if suffix == ".obj":
-        _write_obj(path, vertices, [faces, quads])
-    elif suffix == ".off":
-        _write_off(path, vertices, [faces, quads])
-    else:
-        import trimesh
+    with atomic_output(path) as tmp:
+        if suffix == ".obj":
+            _write_obj(tmp, vertices, [faces, quads])
+        elif suffix == ".off":
+            _write_off(tmp, vertices, [faces, quads])
+        else:
+            import trimesh
 
-        tris = np.concatenate([faces, quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-        trimesh.Trimesh(vertices, tris, process=False).export(path)
+            tris = np.concatenate([faces, quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+            trimesh.Trimesh(vertices, tris, process=False).export(tmp, file_type=suffix.lstrip("."))
 
 
 def save_cage(path: str | os.PathLike, cage: Cage) -> None:

@@ -2,10 +2,187 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
+from numbers import Integral, Real
 from types import MappingProxyType
 from typing import Any
+
+import numpy as np
+
+from ._errors import OptionError
+
+_TRUE = ("true", "yes", "on", "1")
+_FALSE = ("false", "no", "off", "0")
+_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}
+
+
+def _is_tracer(value) -> bool:
+    import jax
+
+    return isinstance(value, jax.core.Tracer)
+
+
+@dataclass(frozen=True)
+class Option:
+    """One option of a coordinate type: its one default, its declared type and allowed values.
+
+    - `default`: the value used when the option is not given.
+    - `type`: `bool`, `int`, `float`, `str`, or a class (or tuple of classes) for structured
+      values (e.g. `NewtonConfig`); `object` accepts anything `check` accepts.
+    - `check`: optional predicate on the converted value (a range, a shape).
+    - `allowed`: what `check` allows, in words (used in messages and `cagejax methods`).
+    - `choices`: the allowed strings of a `str` option.
+    - `nullable`: whether `None` is allowed (by default: when the default is `None`).
+
+    `convert` checks a Python value (as given to `bind`), `parse` a command-line string; both
+    return the value to use or raise `OptionError` naming the option, the value and what is
+    allowed.
+    """
+
+    default: Any
+    type: Any
+    check: Callable[[Any], bool] | None = None
+    allowed: str = ""
+    choices: tuple[str, ...] = ()
+    nullable: bool | None = None
+
+    @property
+    def accepts_none(self) -> bool:
+        return self.default is None if self.nullable is None else self.nullable
+
+    def describe(self) -> str:
+        """What the option accepts, in words (e.g. `"an integer >= 6"`)."""
+        if self.choices:
+            text = "one of " + ", ".join(repr(c) for c in self.choices)
+        else:
+            types = self.type if isinstance(self.type, tuple) else (self.type,)
+            text = _TYPE_WORDS.get(self.type) or (
+                "a value" if self.type is object else "a " + " or ".join(t.__name__ for t in types)
+            )
+            if self.allowed:
+                text = f"{text} {self.allowed}"
+        return f"{text}, or none" if self.accepts_none else text
+
+    def _fail(self, name: str, value, method: str | None, why: str = ""):
+        where = f"option {name!r}" + (f" of method {method!r}" if method else "")
+        value_text = repr(value) if not hasattr(value, "shape") else f"an array of shape {tuple(value.shape)}"
+        raise OptionError(f"{where}: got {value_text}{why}; expected {self.describe()}")
+
+    def convert(self, name: str, value, method: str | None = None):
+        """The checked value of a Python `value` for this option (tracers pass unchecked)."""
+        if value is None:
+            if self.accepts_none:
+                return None
+            self._fail(name, value, method)
+        if _is_tracer(value):
+            return value
+        t = self.type
+        if t is bool:
+            if not isinstance(value, bool | np.bool_):
+                self._fail(name, value, method)
+            value = bool(value)
+        elif t is int:
+            if isinstance(value, bool | np.bool_) or not isinstance(value, Integral):
+                if isinstance(value, np.ndarray) and value.ndim == 0 and np.issubdtype(value.dtype, np.integer):
+                    value = int(value)
+                else:
+                    self._fail(name, value, method)
+            value = int(value)
+        elif t is float:
+            if isinstance(value, np.ndarray) and value.ndim == 0:
+                value = value[()]
+            if isinstance(value, bool | np.bool_) or not isinstance(value, Real):
+                self._fail(name, value, method)
+            value = float(value)
+            if not math.isfinite(value):
+                self._fail(name, value, method)
+        elif t is str:
+            if not isinstance(value, str) or (self.choices and value not in self.choices):
+                self._fail(name, value, method)
+        elif t is not object and not isinstance(value, t):
+            self._fail(name, value, method)
+        if self.check is not None:
+            try:
+                ok = bool(self.check(value))
+            except (TypeError, ValueError, IndexError, AttributeError):
+                ok = False
+            if not ok:
+                self._fail(name, value, method)
+        return value
+
+    def parse(self, name: str, text: str, method: str | None = None):
+        """The checked value of a command-line string (`-O name=text`)."""
+        lowered = text.strip().lower()
+        if lowered in ("none", "null") and self.accepts_none:
+            return None
+        t = self.type
+        if t is bool:
+            if lowered not in _TRUE + _FALSE:
+                self._fail(name, text, method, " (write true/false, yes/no, on/off or 1/0)")
+            return lowered in _TRUE
+        if t is int:
+            try:
+                value = int(text.strip())
+            except ValueError:
+                self._fail(name, text, method)
+            return self.convert(name, value, method)
+        if t is float:
+            try:
+                value = float(text.strip())
+            except ValueError:
+                self._fail(name, text, method)
+            return self.convert(name, value, method)
+        if t is str:
+            return self.convert(name, text.strip(), method)
+        self._fail(name, text, method, " (this option cannot be set from the command line)")
+
+
+def option_from_default(default) -> Option:
+    """An `Option` whose type is inferred from a plain default (for registrations that give one)."""
+    if isinstance(default, Option):
+        return default
+    for t in (bool, int, float, str):
+        if type(default) is t:
+            return Option(default, t)
+    return Option(default, object)
+
+
+def _positive(v) -> bool:
+    return v > 0
+
+
+#: Options shared by the pointwise coordinate types (one default, one check, in one place).
+EPS = Option(None, float, _positive, "> 0 (relative snapping tolerance; none: the dtype's default)")
+BATCH_SIZE = Option(None, int, _positive, ">= 1 (points per vmapped batch; none: automatic)")
+
+
+def positive_int(default: int, low: int = 1) -> Option:
+    """An integer option `>= low`."""
+    return Option(default, int, lambda v: v >= low, f">= {low}")
+
+
+def real(default: float | None, low: float | None = None, high: float | None = None, *,
+         open_low: bool = False, open_high: bool = False) -> Option:  # fmt: skip
+    """A finite float option in `[low, high]` (open ends where asked)."""
+
+    def check(v) -> bool:
+        ok_low = low is None or (v > low if open_low else v >= low)
+        ok_high = high is None or (v < high if open_high else v <= high)
+        return ok_low and ok_high
+
+    parts = []
+    if low is not None:
+        parts.append(f"{'>' if open_low else '>='} {low:g}")
+    if high is not None:
+        parts.append(f"{'<' if open_high else '<='} {high:g}")
+    return Option(default, float, check, " and ".join(parts))
+
+
+def choice(default: str, choices) -> Option:
+    """A string option with a fixed set of values."""
+    return Option(default, str, choices=tuple(choices))
 
 
 @dataclass(frozen=True)
@@ -49,7 +226,9 @@ class Method:
       the points on axis 0 when `properties.pointwise` (binding then evaluates it in chunks).
     - `pose(binding, deformed_vertices) -> (n, 3)` maps one deformed cage to deformed points;
       the default is `weights @ deformed_vertices` (Eq. 2 of the report).
-    - `options`: the keyword options `compute` accepts, with their defaults.
+    - `options`: the keyword options `compute` accepts: name -> `Option` (default, type and
+      allowed values; a plain default is wrapped with its inferred type). `check_options`
+      validates a set of options once, `defaults` lists the defaults.
     - `validate(points, cage, **options)`: optional host-side check run by `bind` on concrete
       inputs before the (jitted) `compute`; raises `ValueError` for input the method rejects
       (e.g. non-planar faces), which a traced `compute` cannot inspect.
@@ -63,19 +242,55 @@ class Method:
     properties: MethodProperties
     compute: Callable[..., Mapping[str, Any]]
     pose: Callable[..., Any] | None = None
-    options: Mapping[str, Any] = field(default_factory=dict)
+    options: Mapping[str, Option] = field(default_factory=dict)
     validate: Callable[..., None] | None = None
     progress: bool = False
 
+    def __post_init__(self):
+        wrapped = {k: option_from_default(v) for k, v in self.options.items()}
+        object.__setattr__(self, "options", MappingProxyType(wrapped))
+
+    @property
+    def defaults(self) -> dict[str, Any]:
+        """Each option's default."""
+        return {k: o.default for k, o in self.options.items()}
+
+    def check_options(self, options: Mapping[str, Any]) -> dict[str, Any]:
+        """All options with their defaults filled in, each value checked against its declared
+        type and range; `OptionError` names an unknown option or a bad value."""
+        unknown = sorted(set(options) - set(self.options))
+        if unknown:
+            allowed = ", ".join(sorted(self.options)) or "none"
+            raise OptionError(f"unknown option(s) {unknown} for method {self.name!r}; allowed: {allowed}")
+        return {
+            k: o.convert(k, options[k], self.name) if k in options else o.default for k, o in self.options.items()
+        }
+
+    def parse_options(self, pairs: Mapping[str, str]) -> dict[str, Any]:
+        """Command-line `name -> text` options parsed by their declared types (not defaulted)."""
+        unknown = sorted(set(pairs) - set(self.options))
+        if unknown:
+            allowed = ", ".join(sorted(self.options)) or "none"
+            raise OptionError(f"unknown option(s) {unknown} for method {self.name!r}; allowed: {allowed}")
+        return {k: self.options[k].parse(k, text, self.name) for k, text in pairs.items()}
+
     def describe(self) -> dict[str, Any]:
-        """Name, summary, reference, options and properties as plain data."""
+        """Name, summary, reference, options (default and what is allowed) and properties as plain data."""
         return {
             "name": self.name,
             "summary": self.summary,
             "reference": self.reference,
-            "options": dict(self.options),
+            "options": {
+                k: {"default": _plain(o.default), "allowed": o.describe()} for k, o in self.options.items()
+            },
             **asdict(self.properties),
         }
+
+
+def _plain(value):
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return repr(value)
 
 
 _METHODS: dict[str, Method] = {}
@@ -84,18 +299,18 @@ _METHODS: dict[str, Method] = {}
 def register(method: Method) -> Method:
     """Add a coordinate type to the registry (by its unique `name`)."""
     if method.name in _METHODS and _METHODS[method.name] is not method:
-        raise ValueError(f"a coordinate method named {method.name!r} is already registered")
+        raise OptionError(f"a coordinate method named {method.name!r} is already registered")
     _METHODS[method.name] = method
     return method
 
 
 def get_method(name: str) -> Method:
-    """The registered method called `name`; `KeyError` listing the known names otherwise."""
+    """The registered method called `name`; `OptionError` listing the known names otherwise."""
     try:
         return _METHODS[name]
-    except KeyError:
+    except (KeyError, TypeError):
         known = ", ".join(sorted(_METHODS))
-        raise KeyError(f"unknown coordinate method {name!r}; available: {known}") from None
+        raise OptionError(f"unknown coordinate method {name!r}; available: {known}") from None
 
 
 def methods() -> Mapping[str, Method]:

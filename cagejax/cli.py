@@ -4,22 +4,88 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from pathlib import Path
 
 # Modules that add subcommands: each defines `register(subparsers)`, whose parsers set
 # `func=callable(args) -> int`.
 _SUBCOMMAND_MODULES = ["cagejax._cli_core", "cagejax._cli_cage", "cagejax._cli_augment"]
+
+FLOAT32_HELP = "compute in float32 (default float64); accepted before or after the subcommand"
+NO_CACHE_HELP = (
+    "do not use the persistent JAX compilation cache ($CAGEJAX_COMPILE_CACHE=0 does the same; "
+    "by default it lives in $XDG_CACHE_HOME/cagejax or ~/.cache/cagejax)"
+)
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("cagejax")
+    except PackageNotFoundError:  # running from a source tree
+        return "0.0.0"
+
+
+def compile_cache_dir(disabled: bool = False) -> Path | None:
+    """The folder of the command line's persistent compilation cache, or `None` when it is off
+    (`--no-compile-cache`, or `CAGEJAX_COMPILE_CACHE` set to `0`/`off`/`false`/`no`). The
+    variable may also name the folder; otherwise `$XDG_CACHE_HOME/cagejax` or `~/.cache/cagejax`."""
+    setting = os.environ.get("CAGEJAX_COMPILE_CACHE", "").strip()
+    if disabled or setting.lower() in ("0", "off", "false", "no"):
+        return None
+    if setting and setting.lower() not in ("1", "on", "true", "yes"):
+        return Path(setting).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "cagejax" / "jax"
+
+
+def _configure_jax(args) -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    folder = compile_cache_dir(args.no_compile_cache)
+    if folder is None:
+        return
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # no writable cache folder: run without the cache
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cagejax", description="Cage-based deformation of 3D geometry (JAX)."
     )
-    parser.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
+    parser.add_argument("--version", action="version", version=f"cagejax {_version()}")
+    parser.add_argument("--float32", action="store_true", help=FLOAT32_HELP)
+    parser.add_argument("--no-compile-cache", action="store_true", help=NO_CACHE_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    for p in sub.choices.values():  # the global flags after the subcommand too
+        p.add_argument("--float32", action="store_true", default=argparse.SUPPRESS, help=FLOAT32_HELP)
+        p.add_argument("--no-compile-cache", action="store_true", default=argparse.SUPPRESS, help=NO_CACHE_HELP)
     return parser
+
+
+def _one_line(err: BaseException) -> str:
+    text = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+    return " ".join(str(text).split()) or type(err).__name__
+
+
+def _runtime_message(err: BaseException) -> str:
+    """The meaningful line of a JAX runtime error (e.g. an `eqx.error_if` raised inside a solve)."""
+    for line in str(err).splitlines():
+        line = line.strip()
+        for prefix in ("jaxlib.xla_extension.XlaRuntimeError:", "INTERNAL:", "EqxRuntimeError:"):
+            line = line.removeprefix(prefix).strip()
+        if line and not line.startswith(("-", "An error occurred", "Traceback")):
+            return line[:300]
+    return type(err).__name__
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,12 +94,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    import jax
+    from jax.errors import JaxRuntimeError
 
-    jax.config.update("jax_enable_x64", not args.float32)
+    from ._errors import CagejaxError
+
     try:
+        _configure_jax(args)
         return int(args.func(args) or 0)
-    except (OSError, ValueError, KeyError, TypeError, FloatingPointError) as err:
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"cagejax {args.command}: error: {message}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"cagejax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (CagejaxError, OSError) as err:
+        print(f"cagejax {args.command}: error: {_one_line(err)}", file=sys.stderr)
+        return 1
+    except JaxRuntimeError as err:  # a check inside a compiled solve (e.g. no convergence)
+        print(f"cagejax {args.command}: error: {_runtime_message(err)}", file=sys.stderr)
         return 1

@@ -8,6 +8,8 @@ arrays once, and jitted code only consumes them.
 - `tetrahedralize`: pytetwild (fTetWild) mesh of the cage interior, fixed up so that the cage
   vertices are exactly its first `c` vertices and every boundary vertex lies on the cage.
 - `boundary_conditions`: Dirichlet values of the cage's hat functions at the mesh vertices.
+- `conform_embedding`: the one boundary policy for a given tet mesh: boundary vertices within
+  `boundary_tol` of the cage are snapped onto it (with a warning), farther ones are refused.
 - `cotangent_laplacian`, `mass_matrix`: linear FEM operators (libigl's sign conventions).
 - `locate`, `interpolate`: point location in the tet mesh (uniform grid of tet bounding boxes)
   and barycentric interpolation of vertex values to arbitrary points.
@@ -31,6 +33,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._cage import Cage
 from ._errors import CagejaxError
+from ._registry import Option, choice, real
 
 
 class EmbeddingError(CagejaxError):
@@ -460,10 +463,12 @@ def prepare_embedding(
     edge_length_fac: float = 0.05,
     max_volume: float | None = None,
     rel_tol: float = 1e-8,
+    boundary_tol: float | None = None,
 ):
     """The tet mesh and Dirichlet data an energy-based coordinate type is solved with.
 
-    `embedding` is `None` (mesh with `tetrahedralize`) or a given `(tet_vertices, tets)`; extra
+    `embedding` is `None` (mesh with `tetrahedralize`) or a given `(tet_vertices, tets)`, made
+    to conform to the cage by `conform_embedding` (`boundary_tol`); extra
     point `handles (h, 3)` strictly inside are inserted as mesh vertices (tets split around them)
     and get Kronecker columns `c .. c + h - 1`. Checks that every cage vertex is a mesh vertex
     and every boundary vertex is on the cage.
@@ -473,17 +478,7 @@ def prepare_embedding(
     if embedding is None:
         V, T = tetrahedralize(cage, edge_length_fac=edge_length_fac, max_volume=max_volume)
     else:
-        try:
-            V, T = embedding
-        except (TypeError, ValueError):
-            raise TypeError("embedding must be None or a (tet_vertices, tets) pair") from None
-        V = np.array(V, dtype=np.float64)
-        T = np.asarray(T)
-        if V.ndim != 2 or V.shape[1] != 3 or T.ndim != 2 or T.shape[1] != 4:
-            raise EmbeddingError(f"embedding must be (m, 3) vertices and (k, 4) tets, got {V.shape}, {T.shape}")
-        if not np.issubdtype(T.dtype, np.integer) or T.min() < 0 or T.max() >= len(V):
-            raise EmbeddingError("embedding tets must be integer indices into its vertices")
-        T = _orient_positive(V, T)
+        V, T = conform_embedding(cage, embedding, boundary_tol=boundary_tol)
     c = cage.n_vertices
     handle_ids = np.zeros(0, dtype=np.int64)
     if handles is not None:
@@ -512,6 +507,132 @@ def prepare_embedding(
         order = np.argsort(bi)
         bi, bv = bi[order], bv[order]
     return V, T, bi, bv
+
+
+DEFAULT_BOUNDARY_TOL = 1e-6
+
+
+def _as_embedding(embedding) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        V, T = embedding
+    except (TypeError, ValueError):
+        raise EmbeddingError("embedding must be None or a (tet_vertices, tets) pair") from None
+    V = np.array(V, dtype=np.float64)
+    T = np.asarray(T)
+    if V.ndim != 2 or V.shape[1] != 3 or T.ndim != 2 or T.shape[1] != 4:
+        raise EmbeddingError(f"embedding must be (m, 3) vertices and (k, 4) tets, got {V.shape}, {T.shape}")
+    if not np.all(np.isfinite(V)):
+        raise EmbeddingError("embedding vertices contain NaN or Inf")
+    if len(T) == 0 or not np.issubdtype(T.dtype, np.integer) or T.min() < 0 or T.max() >= len(V):
+        raise EmbeddingError("embedding tets must be integer indices into its vertices")
+    return V, T.astype(np.int64)
+
+
+def _closest_on_cage(p: np.ndarray, cage: Cage) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from each point to the cage surface (triangles, bilinear quads) and the closest point."""
+    import igl
+
+    cage_v = np.asarray(cage.vertices, dtype=np.float64)
+    dist = np.full(len(p), np.inf)
+    closest = p.copy()
+    tris = np.asarray(cage.triangles, dtype=np.int64)
+    if len(tris):
+        d2, _, c = igl.point_mesh_squared_distance(p, cage_v, tris)
+        dist, closest = np.sqrt(d2), np.asarray(c)
+    for quad in np.asarray(cage.quads, dtype=np.int64):
+        q = cage_v[quad]
+        u, v, _ = _inverse_bilinear(p, *(q[k][None, :] for k in range(4)))
+        u, v = np.clip(u, 0.0, 1.0), np.clip(v, 0.0, 1.0)
+        x = ((1 - u) * (1 - v))[:, None] * q[0] + (u * (1 - v))[:, None] * q[1]
+        x = x + (u * v)[:, None] * q[2] + ((1 - u) * v)[:, None] * q[3]
+        d = np.linalg.norm(p - x, axis=1)
+        better = d < dist
+        dist[better], closest[better] = d[better], x[better]
+    return dist, closest
+
+
+def conform_embedding(cage: Cage, embedding, *, boundary_tol: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The boundary policy of harmonic, bbw and lbc for a given tet mesh `(tet_vertices, tets)`.
+
+    Every boundary vertex of the mesh must lie on the cage and every cage vertex must be a mesh
+    vertex, up to `boundary_tol` (relative to the cage's bounding-box diagonal; default
+    `DEFAULT_BOUNDARY_TOL`). Vertices within it are snapped onto the cage (cage vertices
+    exactly), with a `RuntimeWarning` giving the largest deviation when any moved by more than
+    `1e-8` of the diagonal; farther vertices raise `EmbeddingError` naming `boundary_tol`.
+    Tets are oriented positively.
+
+    **Returns:** `(tet_vertices (m, 3) float64, tets (k, 4) int64)`.
+    """
+    import warnings
+
+    tol_rel = DEFAULT_BOUNDARY_TOL if boundary_tol is None else float(boundary_tol)
+    if not (np.isfinite(tol_rel) and tol_rel >= 0):
+        raise EmbeddingError(f"boundary_tol must be a non-negative number, got {boundary_tol!r}")
+    V, T = _as_embedding(embedding)
+    cage_v = np.asarray(cage.vertices, dtype=np.float64)
+    diag = float(np.linalg.norm(cage_v.max(axis=0) - cage_v.min(axis=0)))
+    tol = tol_rel * diag
+    hint = f"boundary_tol={tol_rel:g} of the diagonal; pass a larger boundary_tol to snap them onto the cage"
+    bverts = np.unique(boundary_faces(T))
+    dist, closest = _closest_on_cage(V[bverts], cage)
+    far = dist > tol
+    if far.any():
+        raise EmbeddingError(
+            f"{int(far.sum())} boundary vertices of the tet mesh are off the cage by up to "
+            f"{dist.max() / diag:.3g} of the diagonal (e.g. vertices {bverts[far][:10].tolist()}; {hint})"
+        )
+    moved = np.where(dist > 1e-12 * diag, dist, 0.0)  # leave vertices on the cage bit-exact
+    V[bverts[moved > 0]] = closest[moved > 0]
+    from scipy.spatial import cKDTree
+
+    gap, near = cKDTree(V).query(cage_v)
+    if np.any(gap > tol):
+        bad = np.flatnonzero(gap > tol)
+        raise EmbeddingError(
+            f"cage vertices {bad[:10].tolist()} are not vertices of the embedding (nearest mesh vertex "
+            f"{gap.max() / diag:.3g} of the diagonal away; {hint})"
+        )
+    if len(np.unique(near)) < len(near):
+        raise EmbeddingError("two cage vertices snap to the same vertex of the embedding")
+    gap = np.where(gap > 0, gap, 0.0)
+    V[near] = cage_v
+    largest = max(float(moved.max(initial=0.0)), float(gap.max(initial=0.0))) / diag
+    if largest > 1e-8:
+        n_moved = int(np.sum(moved > 1e-8 * diag) + np.sum(gap > 1e-8 * diag))
+        warnings.warn(
+            f"snapped {n_moved} vertices of the tet mesh onto the cage (largest deviation {largest:.3g} "
+            f"of the diagonal, within boundary_tol={tol_rel:g})",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    T = _orient_positive(V, T)
+    vol = tet_volumes(V, T)
+    if np.any(vol <= 0):
+        raise EmbeddingError(
+            f"{int(np.sum(vol <= 0))} tets are degenerate or inverted after snapping the boundary onto the cage"
+        )
+    return V, T
+
+
+def _embedding_pair(v) -> bool:
+    return len(v) == 2
+
+
+def _points_array(v) -> bool:
+    a = np.asarray(v, dtype=np.float64)
+    return a.size > 0 and a.size % 3 == 0 and bool(np.all(np.isfinite(a)))
+
+
+#: The options of the tet-mesh coordinate types (harmonic, bbw; lbc takes the first two).
+EMBEDDING_OPTIONS = {
+    "embedding": Option(None, (tuple, list), _embedding_pair, "(tet_vertices, tets) pair"),
+    "boundary_tol": real(DEFAULT_BOUNDARY_TOL, 0.0),
+    "edge_length_fac": real(0.05, 0.0, 1.0, open_low=True, open_high=True),
+    "max_volume": real(None, 0.0, open_low=True),
+    "outside": choice("error", ("error", "clamp")),
+}
+#: Extra point handles of bbw: an `(h, 3)` array.
+HANDLES = Option(None, object, _points_array, "(h, 3) array of finite points")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -977,6 +1098,7 @@ __all__ = [
     "boundary_conditions",
     "boundary_faces",
     "check_boundary_covered",
+    "conform_embedding",
     "cotangent_laplacian",
     "embed_cage_vertices",
     "harmonic_solve",

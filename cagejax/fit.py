@@ -678,10 +678,7 @@ def fit_rest_cage(
             raise ValueError(f"deformed_cage must have shape {rest.shape}, got {dc.shape}")
         if tgt.shape != pts.shape:
             raise ValueError(f"target must have the shape of points {pts.shape}, got {tgt.shape}")
-    opts = {**m.options, **(options or {})}
-    unknown = set(opts) - set(m.options)
-    if unknown:
-        raise TypeError(f"unknown option(s) {sorted(unknown)} for method {method!r}")
+    opts = m.check_options(options or {})
     weights = {"tightness": tightness, "volume": volume, "enclosure": enclosure, "data": data_weight, "smoothness": smoothness,
                "edge_length": edge_length, "rigidity": rigidity}
     data = _RestData(

@@ -133,7 +133,7 @@ def test_rest_cage_loss_gradient_through_binding():
     res = fit.fit_rest_cage(points, cage, deformed_cage=deformed, target=target, tightness=0.0, steps=2)
     assert "data" in res.terms
     data = fit._RestData(
-        method="mvc", options=tuple(sorted(cj.get_method("mvc").options.items())), cage=cage,
+        method="mvc", options=tuple(sorted(cj.get_method("mvc").defaults.items())), cage=cage,
         points=jnp.asarray(points), rest=cage.vertices, scale=jnp.asarray(cage.diagonal()),
         volume=jnp.asarray(cage.volume()), gap=jnp.asarray(1.0), topology=fit.CageTopology.of(cage),
         weights={k: jnp.asarray(1.0) for k in ("tightness", "volume", "enclosure", "data", "smoothness",

@@ -73,7 +73,7 @@ def test_errors():
         harmonic(np.array([[2.0, 0.0, 0.0]]), c, embedding=tet_mesh("cube"))
     W = harmonic(np.array([[2.0, 0.0, 0.0]]), c, embedding=tet_mesh("cube"), outside="clamp")
     np.testing.assert_allclose(W.sum(), 1.0)
-    with pytest.raises(TypeError, match="unknown option"):
+    with pytest.raises(cj.OptionError, match="unknown option"):
         cj.bind(np.zeros((1, 3)), c, method="harmonic", eps=1e-3)
 
 

@@ -391,15 +391,15 @@ def test_bind_bad_options():
 
     cage, v, t, bi, bv = _mesh("cube")
     pts = np.zeros((2, 3))
-    with pytest.raises(LBCError, match="scheme"):
+    with pytest.raises(cj.OptionError, match="scheme"):
         cj.bind(pts, cage, method="lbc", embedding=(v, t), scheme="quadratic")
-    with pytest.raises(LBCError, match="alpha"):
+    with pytest.raises(cj.OptionError, match="alpha"):
         cj.bind(pts, cage, method="lbc", embedding=(v, t), alpha=3.0)
-    with pytest.raises((LBCError, TypeError), match="embedding"):  # TypeError: jaxtyping in tests
+    with pytest.raises(cj.OptionError, match="embedding"):
         cj.bind(pts, cage, method="lbc", embedding=v)
-    with pytest.raises(TypeError, match="unknown option"):
+    with pytest.raises(cj.OptionError, match="unknown option"):
         cj.bind(pts, cage, method="lbc", embedding=(v, t), penalty=1.0)
-    with pytest.raises(LBCError, match="solve_dtype"):
+    with pytest.raises(cj.OptionError, match="solve_dtype"):
         cj.bind(pts, cage, method="lbc", embedding=(v, t), solve_dtype="float16")
 
 

@@ -19,7 +19,7 @@ from .. import embedding as emb
 from .._cage import Cage
 from .._lbs import lbs_pose_translations
 from .._qp import BoxQP, box_qp_solve
-from .._registry import Method, MethodProperties, register
+from .._registry import Method, MethodProperties, Option, positive_int, register
 
 
 def bilaplacian(tet_vertices, tets) -> sp.csr_matrix:
@@ -114,7 +114,9 @@ def bbw_pose(binding, deformed_vertices, deformed_handles=None) -> Float[Array, 
 
 
 def _compute(points, cage, *, embedding=None, handles=None, edge_length_fac=0.05, max_volume=None,
-             outside="error", normalize=True, max_iter=100, progress=False):  # fmt: skip
+             outside="error", normalize=True, max_iter=100, boundary_tol=None, progress=False):  # fmt: skip
+    if embedding is not None:
+        embedding = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol)
     W, (V, T, Wm) = bbw(points, cage, embedding=embedding, handles=handles, edge_length_fac=edge_length_fac,
                         max_volume=max_volume, outside=outside, normalize=normalize, max_iter=max_iter,
                         progress=progress, return_embedding=True)  # fmt: skip
@@ -146,7 +148,7 @@ register(
         compute=_compute,
         progress=True,
         pose=bbw_pose,
-        options={"embedding": None, "handles": None, "edge_length_fac": 0.05, "max_volume": None,
-                 "outside": "error", "normalize": True, "max_iter": 100},  # fmt: skip
+        options={**emb.EMBEDDING_OPTIONS, "handles": emb.HANDLES, "normalize": Option(True, bool),
+                 "max_iter": positive_int(100)},  # fmt: skip
     )
 )

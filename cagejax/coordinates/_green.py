@@ -32,7 +32,7 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, Option, register
 
 _FOUR_PI = 4.0 * np.pi
 
@@ -310,6 +310,6 @@ register(
         ),
         compute=_compute,
         pose=_pose,
-        options={"exterior": False, "eps": None, "batch_size": None},
+        options={"exterior": Option(False, bool), "eps": EPS, "batch_size": BATCH_SIZE},
     )
 )

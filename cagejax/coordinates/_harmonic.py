@@ -58,7 +58,10 @@ def harmonic(
     return W
 
 
-def _compute(points, cage, *, embedding=None, edge_length_fac=0.05, max_volume=None, outside="error"):
+def _compute(points, cage, *, embedding=None, edge_length_fac=0.05, max_volume=None, outside="error",
+             boundary_tol=None):  # fmt: skip
+    if embedding is not None:
+        embedding = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol)
     W, (V, T, H) = harmonic(points, cage, embedding=embedding, edge_length_fac=edge_length_fac,
                             max_volume=max_volume, outside=outside, return_embedding=True)  # fmt: skip
     return {"weights": W, "tet_vertices": jnp.asarray(V), "tets": jnp.asarray(T, dtype=jnp.int32), "mesh_weights": H}
@@ -82,6 +85,6 @@ register(
             differentiable=False,
         ),
         compute=_compute,
-        options={"embedding": None, "edge_length_fac": 0.05, "max_volume": None, "outside": "error"},
+        options={**emb.EMBEDDING_OPTIONS},
     )
 )

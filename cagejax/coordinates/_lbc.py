@@ -32,7 +32,7 @@ from .._admm import ADMMConfig, ADMMReport, TVProblem, host_solver, solve_tv
 from .._cage import Cage
 from .._errors import CagejaxError
 from .._progress import solver_progress
-from .._registry import Method, MethodProperties, register
+from .._registry import Method, MethodProperties, Option, choice, positive_int, real, register
 
 LBCConfig = ADMMConfig
 SCHEMES = ("constant", "linear", "square", "sqrt")
@@ -538,7 +538,12 @@ def lbc(
 
 
 def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1.7, gap_rtol=1e-3,
-             box_atol=1e-4, max_iter=10000, check_every=10, linear_solver="auto", solve_dtype="float32", progress=False):  # fmt: skip
+             box_atol=1e-4, max_iter=10000, check_every=10, linear_solver="auto", solve_dtype="float32",
+             boundary_tol=None, progress=False):  # fmt: skip
+    if embedding is not None:
+        from .. import embedding as emb
+
+        embedding = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol)
     config = _config_from_options(rho, alpha, gap_rtol, box_atol, max_iter, check_every)
     weights, report = lbc(points, cage, embedding=embedding, scheme=scheme, config=config,
                           linear_solver=linear_solver, solve_dtype=solve_dtype, progress=progress,
@@ -552,6 +557,12 @@ def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1
         "lbc_converged": report.converged,
     }
     return {"weights": weights, **extra}
+
+
+def _embedding_options():
+    from .. import embedding as emb
+
+    return emb.EMBEDDING_OPTIONS
 
 
 register(
@@ -574,16 +585,17 @@ register(
         compute=_compute,
         progress=True,
         options={
-            "embedding": None,
-            "scheme": "square",
-            "rho": None,
-            "alpha": 1.7,
-            "gap_rtol": 1e-3,
-            "box_atol": 1e-4,
-            "max_iter": 10000,
-            "check_every": 10,
-            "linear_solver": "auto",
-            "solve_dtype": "float32",
+            "embedding": _embedding_options()["embedding"],
+            "boundary_tol": _embedding_options()["boundary_tol"],
+            "scheme": choice("square", SCHEMES),
+            "rho": real(None, 0.0, open_low=True),
+            "alpha": real(1.7, 0.0, 2.0, open_low=True, open_high=True),
+            "gap_rtol": real(1e-3, 0.0, open_low=True),
+            "box_atol": real(1e-4, 0.0, open_low=True),
+            "max_iter": positive_int(10000),
+            "check_every": positive_int(10),
+            "linear_solver": choice("auto", LINEAR_SOLVERS),
+            "solve_dtype": Option("float32", str, choices=("float32", "float64"), nullable=True),
         },
     )
 )

@@ -34,7 +34,7 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, Option, register
 from ._newton import NewtonConfig, newton_solve
 
 # Directions of a regular tetrahedron (sum 0): a well-posed dummy problem for the points whose
@@ -316,6 +316,6 @@ register(
             smoothness="C-inf",
         ),
         compute=_compute,
-        options={"config": None, "eps": None, "batch_size": None},
+        options={"config": Option(None, NewtonConfig), "eps": EPS, "batch_size": BATCH_SIZE},
     )
 )

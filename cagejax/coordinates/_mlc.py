@@ -30,7 +30,7 @@ from .._numerics import (
     safe_sqrt,
     vdot,
 )
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, Option, register
 from ._mec import check_converged, dummy_directions
 from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame
 from ._newton import NewtonConfig, newton_solve
@@ -191,6 +191,6 @@ register(
             smoothness="C-inf",
         ),
         compute=_compute,
-        options={"config": None, "eps": None, "batch_size": None},
+        options={"config": Option(None, NewtonConfig), "eps": EPS, "batch_size": BATCH_SIZE},
     )
 )

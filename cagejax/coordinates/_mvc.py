@@ -26,7 +26,7 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, register
 
 
 class TriangleSet:
@@ -186,6 +186,6 @@ register(
             smoothness="C-inf",
         ),
         compute=_compute,
-        options={"eps": None, "batch_size": None},
+        options={"eps": EPS, "batch_size": BATCH_SIZE},
     )
 )

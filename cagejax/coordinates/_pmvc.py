@@ -19,7 +19,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
 from .._numerics import default_rel_eps, floating_dtype, plane_rel_eps, safe_div, vcross, vdot, vsub
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, positive_int, register
 from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame
 
 DEFAULT_DIRECTIONS = 6 * 24 * 24
@@ -179,6 +179,6 @@ register(
             smoothness="C0",
         ),
         compute=_compute,
-        options={"n_directions": DEFAULT_DIRECTIONS, "eps": None, "batch_size": None},
+        options={"n_directions": positive_int(DEFAULT_DIRECTIONS, 6), "eps": EPS, "batch_size": BATCH_SIZE},
     )
 )

@@ -37,7 +37,7 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, register
 from ._green import (
     FaceSet,
     _on_cage_mask,
@@ -353,6 +353,6 @@ register(
         ),
         compute=_compute,
         pose=_pose,
-        options={"eps": None, "batch_size": None},
+        options={"eps": EPS, "batch_size": BATCH_SIZE},
     )
 )

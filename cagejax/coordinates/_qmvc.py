@@ -32,7 +32,7 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, positive_int, register
 from ._mvc import TriangleSet, face_snapping, triangle_frame
 
 DEFAULT_SAMPLES = 4  # the reference's "SAMPLING FOR SUBMISSION": 2n+1 = 9 nodes per axis
@@ -357,6 +357,6 @@ register(
             smoothness="C0",
         ),
         compute=_compute,
-        options={"n_samples": DEFAULT_SAMPLES, "eps": None, "batch_size": None},
+        options={"n_samples": positive_int(DEFAULT_SAMPLES), "eps": EPS, "batch_size": BATCH_SIZE},
     )
 )

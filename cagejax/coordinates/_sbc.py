@@ -37,7 +37,7 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, real, register
 
 DEFAULT_PLANARITY_TOL = 1e-6
 
@@ -297,7 +297,7 @@ register(
             smoothness="C-inf",
         ),
         compute=_compute,
-        options={"eps": None, "planarity_tol": DEFAULT_PLANARITY_TOL, "batch_size": None},
+        options={"eps": EPS, "planarity_tol": real(DEFAULT_PLANARITY_TOL, 0.0, open_low=True), "batch_size": BATCH_SIZE},
         validate=_validate,
     )
 )

@@ -35,7 +35,7 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import Method, MethodProperties, register
+from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, choice, real, register
 from ._green import boundary_sigma, face_set, green_face_terms, lipman_stretch, unit_normals
 
 _FOUR_PI = 4.0 * np.pi
@@ -522,7 +522,8 @@ register(
         compute=_compute,
         pose=_pose,
         options={
-            "nu": 0.3, "variant": "global", "blend": 1.0, "bulging": 0.0, "eps": None, "batch_size": None,
+            "nu": real(0.3, 0.0, 0.5, open_high=True), "variant": choice("global", ("global", "local")),
+            "blend": real(1.0, 0.0, 1.0), "bulging": real(0.0, 0.0), "eps": EPS, "batch_size": BATCH_SIZE,
         },  # fmt: skip
     )
 )
