@@ -1,5 +1,8 @@
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -80,3 +83,193 @@ def test_demo_writes_outputs(tmp_path):
 def test_console_script_entry_point():
     out = subprocess.run([sys.executable, "-m", "cagejax", "methods"], capture_output=True, text=True, check=True)
     assert "mvc" in out.stdout
+
+
+# --- bad input through the real command line: exit code 1, one line, existing files untouched ----
+
+
+def run_cli(*args, cwd=None, env=None, **kwargs):
+    environ = {**os.environ, "CAGEJAX_COMPILE_CACHE": "0", **(env or {})}
+    return subprocess.run([sys.executable, "-m", "cagejax", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=environ, **kwargs)  # fmt: skip
+
+
+def assert_one_line_error(proc, *fragments):
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr  # one line, no traceback
+    assert "Traceback" not in proc.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+@pytest.fixture()
+def existing(tmp_path):
+    """A pre-existing output file whose bytes must survive a failed command."""
+    path = tmp_path / "existing.npz"
+    path.write_bytes(b"precious bytes")
+    return path
+
+
+@pytest.fixture(scope="module")
+def bound(files):
+    path = files / "bound.npz"
+    mesh = cj.load_mesh(files / "spot.obj")
+    cj.bind(mesh.vertices, cj.load_cage(files / "cage.obj")).save(path)
+    return path
+
+
+def test_cli_typed_option_is_refused_before_work(files, existing):
+    proc = run_cli("bind", files / "spot.obj", files / "cage.obj", "-o", existing, "-m", "green",
+                   "-O", "exterior=maybe")  # fmt: skip
+    assert_one_line_error(proc, "option 'exterior' of method 'green'", "'maybe'", "true or false")
+    assert existing.read_bytes() == b"precious bytes"
+
+
+def test_cli_options_parse_by_declared_type(files, tmp_path):
+    out = tmp_path / "b.npz"
+    assert main(["bind", str(files / "spot.obj"), str(files / "cage.obj"), "-o", str(out), "-m", "green",
+                 "-O", "exterior=no", "-O", "batch-size=64", "--no-progress"]) == 0  # fmt: skip
+    options = cj.load_binding(out).options_dict
+    assert options["exterior"] is False and options["batch_size"] == 64
+
+
+def test_cli_deform_with_binding_checks_the_method(files, bound, existing):
+    d = files
+    proc = run_cli("deform", d / "spot.obj", d / "cage.obj", d / "deformed.obj", "-o", existing, "--binding", bound,
+                   "--method", "green")  # fmt: skip
+    assert_one_line_error(proc, "--method green contradicts the binding", "made with mvc")
+    assert existing.read_bytes() == b"precious bytes"
+
+
+@pytest.mark.slow
+def test_cli_deform_with_binding_checks_options_and_points(files, bound, existing):
+    d = files
+    other = d / "other.obj"  # another model with the same vertex count
+    cj.save_mesh(other, cj.load_mesh(d / "spot.obj").vertices[::-1], np.zeros((0, 3), int))
+    proc = run_cli("deform", other, d / "cage.obj", d / "deformed.obj", "-o", existing, "--binding", bound,
+                   "-O", "eps=1e-9")  # fmt: skip
+    assert_one_line_error(proc, "-O eps=1e-09 contradicts the binding")
+    proc = run_cli("deform", other, d / "cage.obj", d / "deformed.obj", "-o", existing, "--binding", bound)
+    assert_one_line_error(proc, "not the ones this binding was made for")
+    assert existing.read_bytes() == b"precious bytes"
+
+
+@pytest.mark.slow
+def test_cli_override_and_float32_after_subcommand(files, bound, tmp_path):
+    d = files
+    other = d / "other.obj"
+    cj.save_mesh(other, cj.load_mesh(d / "spot.obj").vertices[::-1], np.zeros((0, 3), int))
+    proc = run_cli("deform", other, d / "cage.obj", d / "deformed.obj", "-o", tmp_path / "o.obj", "--binding", bound,
+                   "--allow-other-points")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("bind", d / "spot.obj", d / "cage.obj", "-o", tmp_path / "b32.npz", "--no-progress", "--float32")
+    assert proc.returncode == 0, proc.stderr
+    b32 = cj.load_binding(tmp_path / "b32.npz", cage=cj.load_cage(d / "cage.obj"), points=cj.load_mesh(d / "spot.obj").vertices)
+    assert b32.weights.dtype == np.float32
+    # a float32 binding used by a float64 deform (and the reverse): the fingerprints agree
+    proc = run_cli("deform", d / "spot.obj", d / "cage.obj", d / "deformed.obj", "-o", tmp_path / "p.obj",
+                   "--binding", tmp_path / "b32.npz")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("--float32", "deform", d / "spot.obj", d / "cage.obj", d / "deformed.obj", "-o",
+                   tmp_path / "q.obj", "--binding", bound)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "--float32" in run_cli("bind", "--help").stdout
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("case", "fragments"),
+    [
+        ("batch0", ["--batch-size must be a positive integer, got 0"]),
+        ("demo_foo", ["unknown coordinate method 'foo'"]),
+        ("inside_file", ["which is a file"]),
+        ("bad_index", ["bad.obj:6: face 2 refers to vertex 9, the file has 4 vertices"]),
+        ("empty", ["empty file, not an OBJ file"]),
+        ("binary", ["binary data, not an OBJ file"]),
+        ("corrupt_binding", ["not a cagejax binding file"]),
+        ("n_directions", ["option 'n_directions' of method 'pmvc': got 'abc'; expected an integer >= 6"]),
+        ("unknown_option", ["unknown option(s) ['colour'] for method 'mvc'"]),
+    ],
+)
+def test_cli_bad_input_one_line(files, existing, tmp_path, case, fragments):
+    d = files
+    model, cage = d / "spot.obj", d / "cage.obj"
+    if case == "batch0":
+        proc = run_cli("augment", model, cage, "-n", 2, "-o", tmp_path / "aug", "--batch-size", 0)
+        assert not (tmp_path / "aug").exists()
+    elif case == "demo_foo":
+        proc = run_cli("demo", "--method", "foo", "-o", tmp_path / "demo_out")
+        assert not (tmp_path / "demo_out").exists()  # nothing left behind
+    elif case == "inside_file":
+        proc = run_cli("bind", model, cage, "-o", model / "out.npz")
+        assert "bound" not in proc.stderr  # refused before the bind
+    elif case in ("bad_index", "empty", "binary"):
+        bad = tmp_path / "bad.obj"
+        content = {"bad_index": b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 9\n", "empty": b"",
+                   "binary": bytes(range(256))}[case]  # fmt: skip
+        bad.write_bytes(content)
+        proc = run_cli("bind", bad, cage, "-o", existing)
+    elif case == "corrupt_binding":
+        junk = tmp_path / "junk.npz"
+        junk.write_bytes(b"PK\x03\x04 not really a zip")
+        proc = run_cli("deform", model, cage, d / "deformed.obj", "-o", existing, "--binding", junk)
+    elif case == "n_directions":
+        proc = run_cli("bind", model, cage, "-o", existing, "-m", "pmvc", "-O", "n_directions=abc")
+    else:
+        proc = run_cli("bind", model, cage, "-o", existing, "-O", "colour=red")
+    assert_one_line_error(proc, *fragments)
+    assert existing.read_bytes() == b"precious bytes"
+
+
+def test_cli_interrupt_prints_one_line_and_exits_130(files, existing):
+    script = (
+        "import sys, cagejax, cagejax._cli_core as core\n"
+        "def interrupted(*a, **k):\n    raise KeyboardInterrupt\n"
+        "cagejax.bind = interrupted\n"
+        "from cagejax.cli import main\n"
+        f"sys.exit(main(['bind', {str(files / 'spot.obj')!r}, {str(files / 'cage.obj')!r}, '-o', {str(existing)!r}]))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"})  # fmt: skip
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip() == "cagejax bind: interrupted"
+    assert existing.read_bytes() == b"precious bytes"
+
+
+@pytest.mark.slow
+def test_cli_sigint_during_work(files, existing):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cagejax", "bind", files / "spot.obj", files / "cage.obj", "-o", existing, "-m", "pmvc",
+         "-O", f"n_directions={6 * 96 * 96}", "--no-progress"],
+        stderr=subprocess.PIPE, text=True, env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"},
+    )  # fmt: skip
+    time.sleep(12)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "cagejax bind: interrupted"
+    assert "Traceback" not in err
+    assert existing.read_bytes() == b"precious bytes"
+
+
+def test_cli_version():
+    proc = run_cli("--version")
+    assert proc.returncode == 0 and proc.stdout.strip() == f"cagejax {cj.__version__}"
+
+
+def test_compile_cache_folder(monkeypatch, tmp_path):
+    from cagejax.cli import compile_cache_dir
+
+    monkeypatch.delenv("CAGEJAX_COMPILE_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert compile_cache_dir() == tmp_path / "cagejax" / "jax"
+    assert compile_cache_dir(disabled=True) is None
+    monkeypatch.setenv("CAGEJAX_COMPILE_CACHE", "off")
+    assert compile_cache_dir() is None
+    monkeypatch.setenv("CAGEJAX_COMPILE_CACHE", str(tmp_path / "elsewhere"))
+    assert compile_cache_dir() == tmp_path / "elsewhere"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.delenv("CAGEJAX_COMPILE_CACHE")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert compile_cache_dir() == tmp_path / "home" / ".cache" / "cagejax" / "jax"
