@@ -135,6 +135,57 @@ def _in_temporary_directory():
             os.chdir(cwd)
 
 
+def _ftetwild_module():
+    """pytetwild's compiled fTetWild wrapper, loaded without running `pytetwild/__init__.py`
+    (which imports pyvista, and with it VTK, for features cagejax does not use)."""
+    import importlib.machinery
+    import importlib.util
+    import sys
+
+    name = "pytetwild.PyfTetWildWrapper"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.find_spec("pytetwild")  # finds the package without importing it
+    if spec is None or not spec.submodule_search_locations:
+        raise EmbeddingError("tetrahedralize needs pytetwild (pip install pytetwild)")
+    for folder in spec.submodule_search_locations:
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+            path = Path(folder) / f"PyfTetWildWrapper{suffix}"
+            if path.exists():
+                loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+                module_spec = importlib.util.spec_from_file_location(name, path, loader=loader)
+                module = importlib.util.module_from_spec(module_spec)
+                loader.exec_module(module)
+                sys.modules[name] = module
+                return module
+    raise EmbeddingError(f"pytetwild's compiled module PyfTetWildWrapper was not found in {spec.origin}")
+
+
+def _ftetwild(vertices, triangles, *, edge_length_fac, edge_length_abs, epsilon, optimize, simplify, num_threads,
+              coarsen):  # fmt: skip
+    """fTetWild (Hu et al. 2020) through pytetwild's compiled module, with pytetwild's defaults."""
+    return _ftetwild_module().tetrahedralize_mesh(
+        np.ascontiguousarray(vertices, dtype=np.float64),
+        np.ascontiguousarray(triangles, dtype=np.uint32),
+        optimize,
+        not simplify,  # skip_simplify
+        edge_length_fac,
+        edge_length_abs,
+        epsilon,
+        10.0,  # stop_energy
+        coarsen,
+        num_threads,
+        80,  # num_opt_iter
+        3,  # loglevel (quiet overrides it)
+        True,  # quiet
+        False,  # vtk_ordering
+        False,  # disable_filtering
+        np.empty((0, 3), dtype=np.float64),  # no background sizing field
+        np.empty((0, 4), dtype=np.int32),
+        np.empty(0, dtype=np.float64),
+    )
+
+
 def tetrahedralize(
     cage: Cage,
     *,
@@ -182,8 +233,6 @@ def tetrahedralize(
 
     **Returns:** `(tet_vertices (m, 3) float64, tets (k, 4) int64)`.
     """
-    import pytetwild
-
     cage_v = np.array(cage.vertices, dtype=np.float64)
     tris = np.array(cage.all_triangles, dtype=np.int32)
     diag = float(np.linalg.norm(cage_v.max(axis=0) - cage_v.min(axis=0)))
@@ -201,17 +250,16 @@ def tetrahedralize(
         if base_abs is not None:
             kwargs["edge_length_abs"] = base_abs * scale
         with _in_temporary_directory():  # fTetWild writes __tracked_surface.stl into the cwd
-            tv, tt = pytetwild.tetrahedralize(
+            tv, tt = _ftetwild(
                 cage_v,
                 tris,
                 edge_length_fac=float(edge_length_fac) * scale,
+                edge_length_abs=kwargs.get("edge_length_abs", 0.0),
                 epsilon=float(epsilon),
-                optimize=optimize,
-                simplify=simplify,
-                num_threads=num_threads,
-                coarsen=coarsen,
-                quiet=True,
-                **kwargs,
+                optimize=bool(optimize),
+                simplify=bool(simplify),
+                num_threads=int(num_threads),
+                coarsen=bool(coarsen),
             )
         tv = np.array(tv, dtype=np.float64)
         tt = np.asarray(tt, dtype=np.int64)
@@ -942,7 +990,7 @@ def save_tet_mesh(path: str | os.PathLike, V: Float[ArrayLike, "m 3"], T: ArrayL
     V = np.asarray(V, dtype=np.float64)
     T = np.asarray(T, dtype=np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or T.ndim != 2 or T.shape[1] != 4:
-        raise ValueError(f"expected V (m, 3) and T (k, 4), got {V.shape} and {T.shape}")
+        raise TetMeshFormatError(f"expected V (m, 3) and T (k, 4), got {V.shape} and {T.shape}")
     suffix = path.suffix.lower()
     lines: list[str] = []
     if suffix == ".msh":
@@ -958,9 +1006,10 @@ def save_tet_mesh(path: str | os.PathLike, V: Float[ArrayLike, "m 3"], T: ArrayL
         lines += [f"{a + 1} {b + 1} {c + 1} {d + 1} 0" for a, b, c, d in T.tolist()]
         lines += ["End"]
     else:
-        raise ValueError(f"unknown tet mesh format {path.suffix!r}: use .msh or .mesh")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+        raise TetMeshFormatError(f"unknown tet mesh format {path.suffix!r}: use .msh or .mesh")
+    from ._io import write_text_atomic
+
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 class TetMeshFormatError(CagejaxError):

@@ -1,3 +1,7 @@
+import subprocess
+import sys
+from pathlib import Path
+
 import igl
 import jax
 import jax.numpy as jnp
@@ -6,6 +10,7 @@ import pytest
 from _tetmeshes import cage, prepared, tet_mesh
 from jax.test_util import check_grads
 
+import cagejax as cj
 from cagejax import embedding as emb
 from cagejax import shapes
 
@@ -28,16 +33,46 @@ def test_tetrahedralize_keeps_cage_vertices_first(name):
 
 
 def test_tetrahedralize_resolution_knob(tmp_path, monkeypatch):
+    # fTetWild's tet counts vary from run to run, so the knob is checked where it is
+    # deterministic: what reaches fTetWild, and the invariants of the mesh it returns
     c = cage("cube")
-    coarse = tet_mesh("cube")
+    calls = []
+    real = emb._ftetwild
+
+    def recording(*args, **kwargs):
+        calls.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(emb, "_ftetwild", recording)
     monkeypatch.chdir(tmp_path)
-    # fTetWild's counts vary from run to run and saturate for coarse targets (a cube at 0.5 has
-    # more tets than at 0.15): compare with a clearly finer one
-    fine = emb.tetrahedralize(c, max_volume=0.0015)  # a regular tet of edge 0.23 (= 0.067 diag)
-    assert len(fine[1]) > 1.5 * len(coarse[1])
+    V, T = emb.tetrahedralize(c, max_volume=0.0015)  # a regular tet of edge 0.2366 (= 0.068 diag)
+    assert calls[0]["edge_length_abs"] == pytest.approx((6 * np.sqrt(2) * 0.0015) ** (1 / 3))
+    np.testing.assert_array_equal(V[:8], np.asarray(c.vertices))
+    assert emb.tet_volumes(V, T).min() > 0
+    assert 0.9 * 8.0 < emb.tet_volumes(V, T).sum() <= 8.0 + 1e-9  # inside the (convex) cube, filling it
+    calls.clear()
+    monkeypatch.setattr(emb, "_ftetwild", lambda *a, **k: calls.append(k) or real(*a, **k))
+    emb.tetrahedralize(c, edge_length_fac=0.3)
+    assert calls[0]["edge_length_fac"] == 0.3 and calls[0]["edge_length_abs"] == 0.0
     assert list(tmp_path.iterdir()) == []  # nothing written to the working directory
     with pytest.raises(ValueError, match="edge_length_fac"):
         emb.tetrahedralize(c, edge_length_fac=2.0)
+
+
+def test_no_vtk_imported():
+    # pytetwild's package imports pyvista (and VTK, 566 MB); cagejax loads only its mesher
+    script = (
+        "import sys, cagejax\n"
+        "from cagejax import shapes\n"
+        "from cagejax.embedding import tetrahedralize\n"
+        "assert not [m for m in sys.modules if m.split('.')[0] in ('vtk', 'vtkmodules', 'pyvista')], 'import'\n"
+        "V, T = tetrahedralize(shapes.cube(), edge_length_fac=0.4)\n"
+        "assert len(T) > 0\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('vtk', 'vtkmodules', 'pyvista')]\n"
+        "assert not bad, bad[:5]\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=Path(__file__).parent)
+    assert proc.returncode == 0, proc.stderr
 
 
 def test_embed_cage_vertices_inserts_missing_vertices():
@@ -238,9 +273,59 @@ def test_harmonic_solve_gradient():
 def test_prepare_embedding_errors():
     c = cage("cube")
     V, T = tet_mesh("cube")
-    with pytest.raises(emb.EmbeddingError, match="not vertices of the embedding"):
+    with pytest.raises(emb.EmbeddingError, match="off the cage by up to 0.144 of the diagonal.*boundary_tol"):
         emb.prepare_embedding(c, (V * 0.5, T))
-    with pytest.raises(TypeError, match="embedding must be"):
+    with pytest.raises(emb.EmbeddingError, match="embedding must be"):
         emb.prepare_embedding(c, V)
     with pytest.raises(emb.EmbeddingError, match="not strictly inside"):
         emb.prepare_embedding(c, (V, T), handles=[[5.0, 0, 0]])
+
+
+def _tetgen_like(deviation):
+    """The cube's tet mesh with 12 boundary vertices (inside faces) moved `deviation * diag` off
+    the cage, as an exporter with limited precision or another mesher would leave them."""
+    c = cage("cube")
+    V, T = tet_mesh("cube")
+    V = V.copy()
+    on_one_face = np.flatnonzero(np.sum(np.isclose(np.abs(V), 1.0), axis=1) == 1)
+    chosen = on_one_face[:12]
+    axis = np.argmax(np.isclose(np.abs(V[chosen]), 1.0), axis=1)
+    V[chosen, axis] *= 1.0 + deviation * c.diagonal()  # |x| = 1 on that face: outward by deviation * diag
+    return c, V, T
+
+
+@pytest.mark.parametrize("method", ["harmonic", "bbw", "lbc"])
+def test_one_boundary_policy_refuses_off_cage_vertices(method):
+    c, V, T = _tetgen_like(1e-3)
+    with pytest.raises(emb.EmbeddingError, match=r"12 boundary vertices .* off the cage by up to 0.001 of the "
+                       r"diagonal.*boundary_tol=1e-06"):  # fmt: skip
+        cj.bind(np.zeros((1, 3)), c, method=method, embedding=(V, T))
+
+
+def test_boundary_tol_snaps_with_a_warning():
+    c, V, T = _tetgen_like(1e-3)
+    with pytest.warns(RuntimeWarning, match=r"snapped 12 vertices .*largest deviation 0.001 of the diagonal"):
+        V2, T2 = emb.conform_embedding(c, (V, T), boundary_tol=2e-3)
+    exact = tet_mesh("cube")[0]
+    np.testing.assert_allclose(V2, exact, atol=1e-15)
+    np.testing.assert_array_equal(V2[:8], np.asarray(c.vertices))
+    x = np.array([[0.2, -0.3, 0.1], [0.9, 0.0, 0.5]])
+    with pytest.warns(RuntimeWarning, match="snapped 12 vertices"):
+        b = cj.bind(x, c, method="harmonic", embedding=(V, T), boundary_tol=2e-3)
+    np.testing.assert_allclose(b.weights @ np.asarray(c.vertices), x, atol=1e-10)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a conforming mesh: no warning, bit-exact
+        V3, _ = emb.conform_embedding(c, tet_mesh("cube"))
+    np.testing.assert_array_equal(V3, tet_mesh("cube")[0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["bbw", "lbc"])
+def test_boundary_tol_snaps_for_bbw_and_lbc(method):
+    c, V, T = _tetgen_like(1e-3)
+    x = np.array([[0.2, -0.3, 0.1]])
+    with pytest.warns(RuntimeWarning, match="snapped 12 vertices"):
+        b = cj.bind(x, c, method=method, embedding=(V, T), boundary_tol=2e-3, progress=False)
+    np.testing.assert_allclose(b.weights.sum(), 1.0, atol=1e-6)
