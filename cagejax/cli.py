@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -78,14 +80,13 @@ def _one_line(err: BaseException) -> str:
 
 
 def _runtime_message(err: BaseException) -> str:
-    """The meaningful line of a JAX runtime error (e.g. an `eqx.error_if` raised inside a solve)."""
-    for line in str(err).splitlines():
-        line = line.strip()
-        for prefix in ("jaxlib.xla_extension.XlaRuntimeError:", "INTERNAL:", "EqxRuntimeError:"):
-            line = line.removeprefix(prefix).strip()
-        if line and not line.startswith(("-", "An error occurred", "Traceback")):
-            return line[:300]
-    return type(err).__name__
+    """The message of a check that failed inside compiled code (an `eqx.error_if` in a solve)."""
+    text = str(err)
+    found = re.search(r"EquinoxRuntimeError: (.+)", text) or re.search(r"EqxRuntimeError: (.+)", text)
+    if found:
+        return found.group(1).strip()[:400]
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return (lines[0] if lines else type(err).__name__)[:400]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from ._errors import CagejaxError
 
+    # a check failing inside a host callback is reported below in one line: not also logged
+    logging.getLogger("jax._src.callback").setLevel(logging.CRITICAL)
     try:
         _configure_jax(args)
         return int(args.func(args) or 0)

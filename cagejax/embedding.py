@@ -599,15 +599,18 @@ def _closest_on_cage(p: np.ndarray, cage: Cage) -> tuple[np.ndarray, np.ndarray]
     return dist, closest
 
 
-def conform_embedding(cage: Cage, embedding, *, boundary_tol: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def conform_embedding(
+    cage: Cage, embedding, *, boundary_tol: float | None = None, orient: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """The boundary policy of harmonic, bbw and lbc for a given tet mesh `(tet_vertices, tets)`.
 
     Every boundary vertex of the mesh must lie on the cage and every cage vertex must be a mesh
     vertex, up to `boundary_tol` (relative to the cage's bounding-box diagonal; default
     `DEFAULT_BOUNDARY_TOL`). Vertices within it are snapped onto the cage (cage vertices
     exactly), with a `RuntimeWarning` giving the largest deviation when any moved by more than
-    `1e-8` of the diagonal; farther vertices raise `EmbeddingError` naming `boundary_tol`.
-    Tets are oriented positively.
+    `1e-8` of the diagonal; farther vertices raise `EmbeddingError` naming `boundary_tol`. A
+    snap that flattens or inverts a tet is refused too. With `orient`, tets are oriented
+    positively (otherwise they keep the given vertex order).
 
     **Returns:** `(tet_vertices (m, 3) float64, tets (k, 4) int64)`.
     """
@@ -629,6 +632,7 @@ def conform_embedding(cage: Cage, embedding, *, boundary_tol: float | None = Non
             f"{int(far.sum())} boundary vertices of the tet mesh are off the cage by up to "
             f"{dist.max() / diag:.3g} of the diagonal (e.g. vertices {bverts[far][:10].tolist()}; {hint})"
         )
+    signs = np.sign(tet_volumes(V, T))
     moved = np.where(dist > 1e-12 * diag, dist, 0.0)  # leave vertices on the cage bit-exact
     V[bverts[moved > 0]] = closest[moved > 0]
     from scipy.spatial import cKDTree
@@ -653,13 +657,13 @@ def conform_embedding(cage: Cage, embedding, *, boundary_tol: float | None = Non
             RuntimeWarning,
             stacklevel=2,
         )
-    T = _orient_positive(V, T)
-    vol = tet_volumes(V, T)
-    if np.any(vol <= 0):
+    flipped = np.sign(tet_volumes(V, T)) != signs
+    if np.any(flipped | (signs == 0)):
         raise EmbeddingError(
-            f"{int(np.sum(vol <= 0))} tets are degenerate or inverted after snapping the boundary onto the cage"
+            f"{int(np.sum(flipped | (signs == 0)))} tets of the embedding are degenerate, or inverted by "
+            "snapping the boundary onto the cage"
         )
-    return V, T
+    return V, (_orient_positive(V, T) if orient else T)
 
 
 def _embedding_pair(v) -> bool:

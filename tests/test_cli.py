@@ -163,8 +163,11 @@ def test_cli_override_and_float32_after_subcommand(files, bound, tmp_path):
     proc = run_cli("deform", other, d / "cage.obj", d / "deformed.obj", "-o", tmp_path / "o.obj", "--binding", bound,
                    "--allow-other-points")  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    proc = run_cli("bind", d / "spot.obj", d / "cage.obj", "-o", tmp_path / "b32.npz", "--no-progress", "--float32")
+    cache = tmp_path / "cache"
+    proc = run_cli("bind", d / "spot.obj", d / "cage.obj", "-o", tmp_path / "b32.npz", "--no-progress", "--float32",
+                   env={"CAGEJAX_COMPILE_CACHE": str(cache)})  # fmt: skip
     assert proc.returncode == 0, proc.stderr
+    assert any(f.is_file() for f in cache.rglob("*"))  # the persistent compilation cache was filled
     b32 = cj.load_binding(tmp_path / "b32.npz", cage=cj.load_cage(d / "cage.obj"), points=cj.load_mesh(d / "spot.obj").vertices)
     assert b32.weights.dtype == np.float32
     # a float32 binding used by a float64 deform (and the reverse): the fingerprints agree
@@ -190,6 +193,7 @@ def test_cli_override_and_float32_after_subcommand(files, bound, tmp_path):
         ("corrupt_binding", ["not a cagejax binding file"]),
         ("n_directions", ["option 'n_directions' of method 'pmvc': got 'abc'; expected an integer >= 6"]),
         ("unknown_option", ["unknown option(s) ['colour'] for method 'mvc'"]),
+        ("solver", ["mec: the Newton solve failed for some points"]),
     ],
 )
 def test_cli_bad_input_one_line(files, existing, tmp_path, case, fragments):
@@ -216,6 +220,11 @@ def test_cli_bad_input_one_line(files, existing, tmp_path, case, fragments):
         proc = run_cli("deform", model, cage, d / "deformed.obj", "-o", existing, "--binding", junk)
     elif case == "n_directions":
         proc = run_cli("bind", model, cage, "-o", existing, "-m", "pmvc", "-O", "n_directions=abc")
+    elif case == "solver":  # a check inside a compiled solve: one line too, no traceback
+        far = tmp_path / "far.obj"
+        cj.save_mesh(far, np.array([[5.0, 0.0, 0.0], [0.1, 0.0, 0.0]]), np.zeros((0, 3), int))
+        cj.save_cage(tmp_path / "cube.obj", shapes.cube())
+        proc = run_cli("bind", far, tmp_path / "cube.obj", "-o", existing, "-m", "mec")
     else:
         proc = run_cli("bind", model, cage, "-o", existing, "-O", "colour=red")
     assert_one_line_error(proc, *fragments)

@@ -543,7 +543,7 @@ def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1
     if embedding is not None:
         from .. import embedding as emb
 
-        embedding = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol)
+        embedding = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol, orient=False)
     config = _config_from_options(rho, alpha, gap_rtol, box_atol, max_iter, check_every)
     weights, report = lbc(points, cage, embedding=embedding, scheme=scheme, config=config,
                           linear_solver=linear_solver, solve_dtype=solve_dtype, progress=progress,
