@@ -169,14 +169,16 @@ def _check_meta(path: Path, members: dict[str, np.ndarray]) -> dict[str, Any]:
         raise BindingError(f"{path}: bad binding format version {version!r}")
     if version > BINDING_FORMAT_VERSION:
         raise BindingError(f"{path}: binding format version {version} is newer than this cagejax")
-    expected = {"method": str, "options": dict, "cage_fingerprint": str, "n_points": int, "n_cage_vertices": int,
-                "weights_dtype": str}  # fmt: skip
+    expected = {"method": str, "options": dict, "cage_fingerprint": str, "n_points": int,
+                "n_cage_vertices": int, "weights_dtype": str}  # fmt: skip
     if version >= 2:
         expected["points_fingerprint"] = str
     for key, kind in expected.items():
         value = meta.get(key)
         if not isinstance(value, kind) or isinstance(value, bool):
-            raise BindingError(f"{path}: metadata field {key!r} is missing or not a {kind.__name__} ({value!r})")
+            raise BindingError(
+                f"{path}: metadata field {key!r} is missing or not a {kind.__name__} ({value!r})"
+            )
     missing = [k for k in _REQUIRED_MEMBERS if k not in members]
     if missing:
         raise BindingError(f"{path}: binding file lacks the arrays {missing}")
@@ -240,11 +242,14 @@ def load_binding(
         if not (np.issubdtype(value.dtype, np.number) or value.dtype == bool):
             raise BindingError(f"{path}: array 'extra__{name}' has dtype {value.dtype}, expected numbers")
     if str(weights.dtype) != meta["weights_dtype"]:
-        raise BindingError(f"{path}: weights have dtype {weights.dtype}, the metadata says {meta['weights_dtype']}")
+        raise BindingError(
+            f"{path}: weights have dtype {weights.dtype}, the metadata says {meta['weights_dtype']}"
+        )
     n, c = len(pts), len(cv)
     if meta["n_points"] != n or len(weights) != n:
         raise BindingError(
-            f"{path}: inconsistent point counts: metadata {meta['n_points']}, points {n}, weights {len(weights)}"
+            f"{path}: inconsistent point counts: metadata {meta['n_points']}, points {n}, "
+            f"weights {len(weights)}"
         )
     n_handles = len(extra_np["handles"]) if "handles" in extra_np else 0
     if meta["n_cage_vertices"] != c or weights.shape[1] != c + n_handles:
@@ -311,9 +316,9 @@ def _check_dtype(dtype):
     try:
         dt = np.dtype(dtype)
     except TypeError:
-        raise OptionError(f"dtype must be a floating dtype such as 'float32' or 'float64', got {dtype!r}") from None
+        raise OptionError(f"dtype must be 'float32' or 'float64', got {dtype!r}") from None
     if not np.issubdtype(dt, np.floating) or dt.itemsize < 4:
-        raise OptionError(f"dtype must be 'float32' or 'float64' (coordinates are real numbers), got {dtype!r}")
+        raise OptionError(f"dtype must be 'float32' or 'float64' (coordinates are real), got {dtype!r}")
     return dt
 
 

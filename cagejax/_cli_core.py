@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -30,7 +29,10 @@ def _parse_options(pairs: list[str] | None, method: str = "mvc") -> dict:
 
 
 def _add_bind_arguments(p, *, default_method: str | None = "mvc"):
-    p.add_argument("--method", "-m", default=default_method, help="coordinate type (see `cagejax methods`)")
+    help_text = "coordinate type (see `cagejax methods`; default mvc" + (
+        ", or the binding's with --binding)" if default_method is None else ")"
+    )
+    p.add_argument("--method", "-m", default=default_method, help=help_text)
     p.add_argument(
         "--option", "-O", action="append", metavar="KEY=VALUE",
         help="method option, parsed by its declared type (repeatable; see `cagejax methods`)",
@@ -140,8 +142,8 @@ def _check_against_binding(args, binding) -> None:
     for key, value in parse_method_options(binding.method, args.option).items():
         if stored.get(key) != value:
             raise BindingError(
-                f"-O {key}={value} contradicts the binding {args.binding}, made with {key}={stored.get(key)!r} "
-                "(leave out -O, or bind again)"
+                f"-O {key}={value} contradicts the binding {args.binding}, made with "
+                f"{key}={stored.get(key)!r} (leave out -O, or bind again)"
             )
 
 
@@ -160,7 +162,8 @@ def _cmd_deform(args) -> int:
         _check_against_binding(args, binding)
         if binding.n_points != mesh.vertices.shape[0]:
             raise BindingError(
-                f"binding {args.binding} has {binding.n_points} points, the model has {mesh.vertices.shape[0]}"
+                f"binding {args.binding} has {binding.n_points} points, "
+                f"the model has {mesh.vertices.shape[0]}"
             )
         if not args.allow_other_points:
             binding.check_points(mesh.vertices)

@@ -96,9 +96,11 @@ class Mesh:
         return self.faces
 
 
-_OBJ_KEYWORDS = {"v", "vt", "vn", "vp", "f", "l", "p", "o", "g", "s", "usemtl", "mtllib", "cstype", "deg",
-                 "curv", "surf", "parm", "end", "mg", "lod", "bevel", "c_interp", "d_interp", "shadow_obj",
-                 "trace_obj", "ctech", "stech", "bmat", "step", "curv2", "trim", "hole", "scrv", "sp", "con"}  # fmt: skip
+_OBJ_KEYWORDS = {
+    "v", "vt", "vn", "vp", "f", "l", "p", "o", "g", "s", "usemtl", "mtllib", "cstype", "deg", "curv", "surf",
+    "parm", "end", "mg", "lod", "bevel", "c_interp", "d_interp", "shadow_obj", "trace_obj", "ctech", "stech",
+    "bmat", "step", "curv2", "trim", "hole", "scrv", "sp", "con",
+}  # fmt: skip
 
 
 def _parse_obj(text: str, path) -> tuple[np.ndarray, list[list[int]]]:
@@ -207,9 +209,9 @@ def _read_polygons(path) -> tuple[np.ndarray, list[list[int]]]:
         raise MeshFormatError(f"{path}: vertices {bad[:10].tolist()} (1-based) are NaN or Inf")
     for k, face in enumerate(faces, start=1):
         if min(face) < 0 or max(face) >= len(vertices):
+            bad = max(face) if max(face) >= len(vertices) else min(face)
             raise MeshFormatError(
-                f"{path}: face {k} refers to vertex {max(face) + 1 if max(face) >= len(vertices) else min(face) + 1} "
-                f"(1-based), the file has {len(vertices)} vertices"
+                f"{path}: face {k} refers to vertex {bad + 1} (1-based), the file has {len(vertices)} vertices"
             )
     return vertices, faces
 

@@ -79,20 +79,17 @@ class Option:
         if _is_tracer(value):
             return value
         t = self.type
+        if t in (bool, int, float) and getattr(value, "shape", None) == ():
+            value = np.asarray(value)[()]  # a 0-d NumPy or JAX array: its scalar
         if t is bool:
             if not isinstance(value, bool | np.bool_):
                 self._fail(name, value, method)
             value = bool(value)
         elif t is int:
             if isinstance(value, bool | np.bool_) or not isinstance(value, Integral):
-                if isinstance(value, np.ndarray) and value.ndim == 0 and np.issubdtype(value.dtype, np.integer):
-                    value = int(value)
-                else:
-                    self._fail(name, value, method)
+                self._fail(name, value, method)
             value = int(value)
         elif t is float:
-            if isinstance(value, np.ndarray) and value.ndim == 0:
-                value = value[()]
             if isinstance(value, bool | np.bool_) or not isinstance(value, Real):
                 self._fail(name, value, method)
             value = float(value)

@@ -262,6 +262,7 @@ def test_cli_sigint_during_work(files, existing):
     assert existing.read_bytes() == b"precious bytes"
 
 
+@pytest.mark.slow
 def test_cli_version():
     proc = run_cli("--version")
     assert proc.returncode == 0 and proc.stdout.strip() == f"cagejax {cj.__version__}"
