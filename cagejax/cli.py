@@ -43,12 +43,12 @@ def compile_cache_dir(disabled: bool = False) -> Path | None:
     return Path(base) / "cagejax" / "jax"
 
 
-def _configure_jax(args) -> None:
+def _configure_jax(args, *, command: bool) -> None:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
     folder = compile_cache_dir(args.no_compile_cache)
-    if folder is None:
+    if folder is None or not command:  # `main([...])` called from Python leaves the cache alone
         return
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -90,6 +90,8 @@ def _runtime_message(err: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line on `argv` (default `sys.argv[1:]`); returns the exit code. The
+    persistent compilation cache is used when run as a command (`argv=None`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -102,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     # a check failing inside a host callback is reported below in one line: not also logged
     logging.getLogger("jax._src.callback").setLevel(logging.CRITICAL)
     try:
-        _configure_jax(args)
+        _configure_jax(args, command=argv is None)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"cagejax {args.command}: interrupted", file=sys.stderr)

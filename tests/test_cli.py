@@ -248,17 +248,20 @@ def test_cli_interrupt_prints_one_line_and_exits_130(files, existing):
 
 @pytest.mark.slow
 def test_cli_sigint_during_work(files, existing):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "cagejax", "bind", files / "spot.obj", files / "cage.obj", "-o", existing, "-m", "pmvc",
-         "-O", f"n_directions={6 * 96 * 96}", "--no-progress"],
-        stderr=subprocess.PIPE, text=True, env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"},
-    )  # fmt: skip
-    time.sleep(12)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=600)
-    assert proc.returncode == 130, err
-    assert err.strip().splitlines()[-1] == "cagejax bind: interrupted"
-    assert "Traceback" not in err
+    # a real SIGINT, sent to the process 3 s into the command (after the imports, so that the
+    # signal lands in the work: binding with many PMVC directions)
+    script = (
+        "import os, signal, sys, threading\n"
+        "from cagejax.cli import main\n"
+        "threading.Timer(3.0, os.kill, (os.getpid(), signal.SIGINT)).start()\n"
+        f"sys.argv = ['cagejax', 'bind', {str(files / 'spot.obj')!r}, {str(files / 'cage.obj')!r}, '-o', "
+        f"{str(existing)!r}, '-m', 'pmvc', '-O', 'n_directions={6 * 64 * 64}', '--no-progress']\n"
+        "sys.exit(main())\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=900,
+                          env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"})  # fmt: skip
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip() == "cagejax bind: interrupted"
     assert existing.read_bytes() == b"precious bytes"
 
 
