@@ -69,8 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name in _SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
     for p in sub.choices.values():  # the global flags after the subcommand too
-        p.add_argument("--float32", action="store_true", default=argparse.SUPPRESS, help=FLOAT32_HELP)
-        p.add_argument("--no-compile-cache", action="store_true", default=argparse.SUPPRESS, help=NO_CACHE_HELP)
+        for flag, help_text in (("--float32", FLOAT32_HELP), ("--no-compile-cache", NO_CACHE_HELP)):
+            if flag not in p._option_string_actions:
+                p.add_argument(flag, action="store_true", default=argparse.SUPPRESS, help=help_text)
     return parser
 
 
