@@ -109,6 +109,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"cagejax {args.command}: interrupted", file=sys.stderr)
+        if argv is None:  # a command: leave now, not through a shutdown racing JAX's running threads
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
     except (CagejaxError, OSError) as err:
         print(f"cagejax {args.command}: error: {_one_line(err)}", file=sys.stderr)

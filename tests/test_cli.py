@@ -126,12 +126,12 @@ def test_cli_typed_option_is_refused_before_work(files, existing):
     assert existing.read_bytes() == b"precious bytes"
 
 
-def test_cli_options_parse_by_declared_type(files, tmp_path):
-    out = tmp_path / "b.npz"
-    assert main(["bind", str(files / "spot.obj"), str(files / "cage.obj"), "-o", str(out), "-m", "green",
-                 "-O", "exterior=no", "-O", "batch-size=64", "--no-progress"]) == 0  # fmt: skip
-    options = cj.load_binding(out).options_dict
-    assert options["exterior"] is False and options["batch_size"] == 64
+def test_cli_options_parse_by_declared_type():
+    from cagejax._cli_core import parse_method_options
+
+    options = parse_method_options("green", ["exterior=no", "batch-size=64", "eps=none"])
+    assert options == {"exterior": False, "batch_size": 64, "eps": None}  # not the string "no"
+    assert parse_method_options("somigliana", ["nu=0.25", "variant=local"]) == {"nu": 0.25, "variant": "local"}
 
 
 def test_cli_deform_with_binding_checks_the_method(files, bound, existing):
