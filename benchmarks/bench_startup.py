@@ -6,7 +6,10 @@ is the floor no cache can beat.
     python benchmarks/bench_startup.py            # Spot (2930 points), mvc and somigliana
     python benchmarks/bench_startup.py --smoke    # 400 points, mvc, one run each (CI)
 
-Ratios are wall times over the no-cache run of the same method in this run.
+Ratios are wall times over the no-cache run of the same method in this run. Measured on the
+shared 2-core CPU (busy, float64, Spot, `deform` = bind + pose + write): import alone 9.6 s;
+mvc 23.6 s without the cache, 23.4 s cold, 13.0 s warm (0.55x); somigliana 93 s without,
+96 s cold, 27 s warm (0.29x).
 """
 
 from __future__ import annotations
