@@ -3,11 +3,9 @@
 `min_x 1/2 x^T Q x + q^T x` s.t. `lo <= x <= hi`, one column of `q` at a time, `Q` sparse SPD.
 Solved exactly by the primal-dual active-set method (Hintermüller, Ito, Kunisch 2002: a
 semismooth Newton method on the projection residual `x - clip(x - D^{-1}(Qx + q), lo, hi)`),
-warm-started from the unconstrained solution; each step solves the reduced system on the
-inactive set, which for BBW shrinks to the (local) support of the weight.
-
-This is the only module allowed to import jaxopt (`solver="jaxopt"`, `BoxOSQP`, a reference
-and fallback for small problems).
+warm-started from the unconstrained solution. Each step solves the reduced system on the
+inactive set, either directly or, when the active set is the smaller one, in Schur-complement
+form through one factorization of the whole free block (`_ReducedSolver`).
 """
 
 from __future__ import annotations
@@ -32,24 +30,80 @@ def _factor(A):
     return spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
 
 
-class _DenseReduced:
-    """Dense `Q` and `Z = Q^{-1}` for the reduced solves of small problems: a step with active set
-    `A` and inactive set `I` solves whichever is smaller, `Q_II` (Cholesky) or the Schur system
-    `Z_AA mu = -(x_A + (Z q)_A)`, `x = -Z (q + E_A mu)` (the same minimizer with `x_A` fixed)."""
+class _ReducedSolver:
+    """The reduced solves of the active-set steps, through one factorization of `Q` (n, n).
 
-    def __init__(self, Q):
-        self.Q = Q.toarray()
-        n = self.Q.shape[0]
-        self.Z = _chol_solve(self.Q.copy(), np.eye(n)) if n else np.zeros((0, 0))
+    A step with inactive set `I` and active set `A` (`x_A` fixed) solves `Q_II x_I = -(q_I + Q_IA x_A)`.
+    With `Z = Q^{-1}` that is also the Schur-complement form of the KKT system: `x = -Z (q + E_A mu)`
+    with `Z_AA mu = -(x_A + (Z q)_A)`, which costs `O(|A|^3 + n |A|)` given the columns `Z[:, A]`.
+    Each step takes the cheaper side: a factorization of `Q_II` when `|I| <= |A|`, otherwise the
+    Schur form. `Z` is the dense inverse for `n <= dense_limit`; above, its columns are solved from
+    one sparse LU of `Q` on demand and cached (up to `cache_bytes`), since the active sets of
+    successive steps and of different handles overlap: a BBW step then costs a few solves instead of
+    a factorization of the (nearly full) inactive block.
+    """
+
+    def __init__(self, Q, *, dense_limit: int = 6000, cache_bytes: float = 1e9):
+        self.Qs = sp.csr_matrix(Q)
+        n = self.n = self.Qs.shape[0]
+        self.dense = n <= dense_limit
+        if self.dense:
+            self.Q = self.Qs.toarray()
+            self.Z = _chol_solve(self.Q.copy(), np.eye(n)) if n else np.zeros((0, 0))
+        else:
+            self.lu = _factor(self.Qs)
+            self._capacity = max(1, min(n, int(cache_bytes // (8 * max(n, 1)))))
+            self._cols = np.empty((n, self._capacity))
+            self._slot = np.full(n, -1, dtype=np.int64)
+            self._used = 0
+
+    def apply_inverse(self, b):
+        """`Z b` for `b (n,)`."""
+        return self.Z @ b if self.dense else self.lu.solve(np.ascontiguousarray(b, dtype=np.float64))
+
+    def _ensure_columns(self, A) -> bool:
+        """Solve and cache the missing columns `Z[:, A]` (sparse mode); False if they do not fit."""
+        missing = A[self._slot[A] < 0]
+        if self._used + len(missing) > self._capacity:  # full: start over with this step's columns
+            if len(A) > self._capacity:
+                return False
+            self._slot[:] = -1
+            self._used = 0
+            missing = A
+        e = np.zeros(self.n)
+        for i in missing:
+            e[i] = 1.0
+            self._cols[:, self._used] = self.lu.solve(e)
+            e[i] = 0.0
+            self._slot[i] = self._used
+            self._used += 1
+        return True
 
     def solve(self, q, I, A, x_A, Zq):
-        if len(I) <= len(A):
-            QI = self.Q[I]
-            rhs = -(q[I] + QI[:, A] @ x_A)
-            return _chol_solve(QI[:, I], rhs)
-        ZA = self.Z[A]  # rows (Z is symmetric): a contiguous gather
-        mu = _chol_solve(ZA[:, A], -(x_A + Zq[A]))
-        return -(Zq[I] + (mu @ ZA)[I])
+        """`x_I` of the step (see the class docstring); `Zq = Z q`."""
+        if len(I) <= len(A) or not (self.dense or self._ensure_columns(A)):
+            rhs = -(q[I] + self.Qs[I][:, A] @ x_A)
+            if self.dense:
+                return _chol_solve(self.Q[np.ix_(I, I)], rhs)
+            return _factor(self.Qs[I][:, I]).solve(rhs)
+        if self.dense:
+            mu = _chol_solve(self.Z[np.ix_(A, A)], -(x_A + Zq[A]))
+            e = np.zeros(self.n)
+            e[A] = mu
+            return -(Zq + self.Z @ e)[I]  # one pass over Z instead of gathering Z[:, A]
+        slots = self._slot[A]
+        mu = _chol_solve(self._cols[np.ix_(A, slots)], -(x_A + Zq[A]))
+        e = np.zeros(self._used)
+        e[slots] = mu
+        return -(Zq + self._cols[:, : self._used] @ e)[I]
+
+    def solve_inactive(self, I, b):
+        """`y = Q_II^{-1} b` (the adjoint's solve), by the same two routes."""
+        A = np.setdiff1d(np.arange(self.n), I)
+        q = np.zeros(self.n)
+        q[I] = -b
+        Zq = self.apply_inverse(q) if len(I) > len(A) else None
+        return self.solve(q, I, A, np.zeros(len(A)), Zq)
 
 
 def _chol_solve(A, b):
@@ -66,13 +120,15 @@ def _kkt_violation(x, g, lo, hi, gscale):
     return max(feas, max(stat, sign) / gscale)
 
 
-def box_qp_column(Q, q, lo, hi, x0, *, max_iter=100, tol=1e-10, dense=None):
+def box_qp_column(Q, q, lo, hi, x0, *, max_iter=100, tol=1e-10, reduced=None, Zq=None):
     """One column: returns `(x, inactive_mask, iterations, kkt_violation)`; `Q` csr (n, n),
-    `q`, `x0` (n,); `dense` an optional `_DenseReduced` of `Q` for the reduced solves.
+    `q`, `x0` (n,); `reduced` an optional `_ReducedSolver` of `Q` for the reduced solves (with
+    `Zq = Q^{-1} q` when already known, e.g. minus the unconstrained solution).
 
     Stops when the KKT violation is below `tol` or the active set repeats."""
     d = Q.diagonal()
-    Zq = dense.Z @ q if dense is not None else None
+    if reduced is not None and Zq is None:
+        Zq = reduced.apply_inverse(q)
     gscale = max(float(np.abs(q).max(initial=0.0)), 1e-300)
     x = np.clip(x0, lo, hi)
     g = Q @ x + q
@@ -90,9 +146,9 @@ def box_qp_column(Q, q, lo, hi, x0, *, max_iter=100, tol=1e-10, dense=None):
         inactive = ~(at_lo | at_hi)
         x = np.where(at_lo, lo, np.where(at_hi, hi, 0.0)).astype(np.float64)
         I = np.flatnonzero(inactive)
-        if len(I) and dense is not None:
+        if len(I) and reduced is not None:
             A = np.flatnonzero(~inactive)
-            x[I] = dense.solve(q, I, A, x[A], Zq)
+            x[I] = reduced.solve(q, I, A, x[A], Zq)
         elif len(I):
             QI = Q[I]
             rhs = -(q[I] + QI @ x)
@@ -114,7 +170,8 @@ class BoxQP:
     `Q` is the full `(m, m)` matrix (e.g. `L M^{-1} L` for BBW) and `fixed` the indices `B`.
     """
 
-    def __init__(self, Q, fixed, lo=0.0, hi=1.0, *, max_iter=100, tol=1e-10, dense_limit=3000):
+    def __init__(self, Q, fixed, lo=0.0, hi=1.0, *, max_iter=100, tol=1e-10, dense_limit=6000,
+                 cache_bytes=1e9, reduced=True):
         Q = sp.csr_matrix(Q)
         m = Q.shape[0]
         fixed = np.asarray(fixed, dtype=np.int64)
@@ -124,18 +181,30 @@ class BoxQP:
         self.Q_ff = Q[self.f][:, self.f].tocsr()
         self.Q_fb = Q[self.f][:, fixed].tocsr()
         self.lo, self.hi, self.max_iter, self.tol = float(lo), float(hi), int(max_iter), float(tol)
-        self._lu_ff = None
         self.iterations: list[int] = []
-        # reduced solves through a dense Q_FF and its inverse while |F| <= dense_limit (about 2x
-        # fewer seconds than a sparse LU per step at |F| ~ 1800; memory 16 |F|^2 bytes)
-        self.dense_limit = int(dense_limit)
-        self._dense = None
+        # reduced solves (see `_ReducedSolver`): a dense inverse of Q_FF while |F| <= dense_limit
+        # (memory 16 |F|^2 bytes), cached columns of it from one sparse LU above; `reduced=False`
+        # factors every step's inactive block instead (the plain primal-dual active-set method)
+        self.dense_limit, self.cache_bytes, self.use_reduced = int(dense_limit), float(cache_bytes), bool(reduced)
+        self._reduced = None
+        self._lu_ff = None
+
+    @property
+    def reduced(self) -> _ReducedSolver:
+        if self._reduced is None:
+            self._reduced = _ReducedSolver(self.Q_ff, dense_limit=self.dense_limit, cache_bytes=self.cache_bytes)
+        return self._reduced
 
     def unconstrained(self, g):
         """`w_F = -Q_FF^{-1} Q_FB g`: the warm start (biharmonic weights without bounds)."""
+        rhs = -np.asarray(self.Q_fb @ g)
+        if self.use_reduced and self.reduced.dense:
+            return self.reduced.Z @ rhs
+        if self.use_reduced:
+            return lu_solve_columns(self.reduced.lu, rhs)
         if self._lu_ff is None:
             self._lu_ff = _factor(self.Q_ff)
-        return lu_solve_columns(self._lu_ff, -np.asarray(self.Q_fb @ g))
+        return lu_solve_columns(self._lu_ff, rhs)
 
     def solve(self, g, progress: bool | None = False):
         """Weights `(m, k)` and the inactive (free, off-bound) mask `(m, k)`; `progress`: a bar
@@ -147,17 +216,14 @@ class BoxQP:
         w[self.b] = g
         if len(self.f) == 0:
             return w, inactive
-        use_dense = len(self.f) <= self.dense_limit
-        if use_dense and self._dense is None:
-            self._dense = _DenseReduced(self.Q_ff)
-        dense = self._dense if use_dense else None
+        reduced = self.reduced if self.use_reduced else None
         q_all = np.asarray(self.Q_fb @ g)
-        x0 = -(dense.Z @ q_all) if use_dense else self.unconstrained(g)
+        x0 = self.unconstrained(g)
         self.iterations = []
         bar = progress_bar(k, progress, "box QP", unit="column")
         for j in range(k):
             x, act, it, viol = box_qp_column(self.Q_ff, q_all[:, j], self.lo, self.hi, x0[:, j],
-                                             max_iter=self.max_iter, dense=dense)  # fmt: skip
+                                             max_iter=self.max_iter, reduced=reduced, Zq=-x0[:, j])  # fmt: skip
             if viol > self.tol:
                 raise QPError(
                     f"box QP column {j} did not converge in {self.max_iter} active-set steps "
@@ -181,8 +247,8 @@ class BoxQP:
             I = np.flatnonzero(inactive[self.f, j])
             if len(I) == 0:
                 continue
-            if self._dense is not None:
-                y = _chol_solve(self._dense.Q[I][:, I], r[self.f[I], j])
+            if self.use_reduced:
+                y = self.reduced.solve_inactive(I, r[self.f[I], j])
             else:
                 y = _factor(self.Q_ff[I][:, I]).solve(r[self.f[I], j])
             out[:, j] -= self.Q_fb[I].T @ y
@@ -221,18 +287,3 @@ def box_qp_solve(problem: BoxQP, boundary_values, progress: bool | None = False)
 
     apply.defvjp(fwd, bwd)
     return apply(g)
-
-
-def box_qp_jaxopt(Q, q, lo, hi, *, tol=1e-10, maxiter=20000):
-    """Reference solve of one dense box QP with jaxopt's `BoxOSQP` (small problems only)."""
-    import jaxopt
-
-    Q = jnp.asarray(Q)
-    n = Q.shape[0]
-    solver = jaxopt.BoxOSQP(tol=tol, maxiter=maxiter)
-    params = solver.run(
-        params_obj=(Q, jnp.asarray(q)),
-        params_eq=jnp.eye(n, dtype=Q.dtype),
-        params_ineq=(jnp.full(n, lo, Q.dtype), jnp.full(n, hi, Q.dtype)),
-    ).params
-    return params.primal[0]

@@ -10,7 +10,7 @@ from jax.test_util import check_grads
 import cagejax as cj
 from cagejax import embedding as emb
 from cagejax import shapes
-from cagejax._qp import BoxQP, QPError, box_qp_column, box_qp_jaxopt
+from cagejax._qp import BoxQP, QPError, box_qp_column
 from cagejax.coordinates import bbw
 from cagejax.coordinates._bbw import bbw_mesh_weights, bbw_problem, bilaplacian
 
@@ -23,9 +23,12 @@ def test_matches_libigl_bbw(name):
     diff = np.abs(W - ref).max()
     print(f"{name}: max |BBW - igl.bbw| = {diff:.3g}")
     assert diff <= 1e-6
-    # the sparse-LU path gives the same weights as the dense one
-    W_sparse, _ = BoxQP(bilaplacian(V, T), bi, dense_limit=0).solve(bv)
-    np.testing.assert_allclose(W_sparse, W, atol=1e-9)
+    # every route of the reduced solves gives the same weights: cached columns of a sparse LU (and a
+    # cache so small that it is refilled and bypassed), and the plain method factoring each step
+    Q = bilaplacian(V, T)
+    for kwargs in ({"dense_limit": 0}, {"dense_limit": 0, "cache_bytes": 8 * len(V) * 5}, {"reduced": False}):
+        W_other, _ = BoxQP(Q, bi, **kwargs).solve(bv)
+        np.testing.assert_allclose(W_other, W, atol=1e-9, err_msg=str(kwargs))
 
 
 def test_bilaplacian_matches_libigl_k2():
@@ -58,7 +61,16 @@ def test_invariants(name):
     assert not inactive[bi].any()
 
 
-def test_box_qp_matches_jaxopt_on_a_small_problem():
+def _box_qp_reference(Q, q, lo, hi):
+    """An independent solve of a small dense box QP: SciPy's L-BFGS-B on the same objective."""
+    from scipy.optimize import minimize
+
+    res = minimize(lambda x: (0.5 * x @ Q @ x + q @ x, Q @ x + q), np.zeros(len(q)), jac=True,
+                   method="L-BFGS-B", bounds=[(lo, hi)] * len(q), options={"ftol": 1e-15, "gtol": 1e-12})  # fmt: skip
+    return res.x
+
+
+def test_box_qp_matches_an_independent_solver_on_a_small_problem():
     rng = np.random.default_rng(0)
     n = 12
     B = rng.standard_normal((n, n))
@@ -68,7 +80,7 @@ def test_box_qp_matches_jaxopt_on_a_small_problem():
 
     x, _, it, viol = box_qp_column(sp.csr_matrix(Q), q, 0.0, 1.0, np.zeros(n))
     assert viol <= 1e-10
-    ref = np.asarray(box_qp_jaxopt(Q, q, 0.0, 1.0, tol=1e-10))
+    ref = _box_qp_reference(Q, q, 0.0, 1.0)
     np.testing.assert_allclose(x, ref, atol=1e-6)
     assert ((x <= 0) | (x >= 1)).any()  # the bounds are active somewhere
 
@@ -138,6 +150,13 @@ def test_gradient_wrt_boundary_values_matches_finite_differences():
 
     check_grads(f, (g0,), order=1, modes=("rev",), atol=1e-5, rtol=1e-5, eps=1e-7)
     assert np.all(np.isfinite(jax.jit(jax.grad(f))(g0)))
+    # the adjoint solve through cached sparse-LU columns and through per-column factorizations agree
+    W, inactive = problem.solve(np.asarray(g0))
+    r = rng.standard_normal(W.shape)
+    ref = problem.adjoint(r, inactive)
+    for kwargs in ({"dense_limit": 0}, {"reduced": False}):
+        other = BoxQP(bilaplacian(V, T), bi, **kwargs)
+        np.testing.assert_allclose(other.adjoint(r, inactive), ref, rtol=1e-8, atol=1e-10)
 
 
 def test_errors():
