@@ -11,6 +11,7 @@ from . import cages as cages
 from . import coordinates as coordinates
 from . import fit as fit
 from . import viz as viz
+from ._view import view as view
 from ._binding import Binding as Binding
 from ._binding import BindingError as BindingError
 from ._binding import bind as bind

@@ -1,0 +1,347 @@
+"""The interactive editor (`cagejax.view`, `cagejax view`): editing state, files, binding in a
+worker thread, and the picture a real headless Chromium draws (Playwright), checked by pixels."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cagejax as cj
+from cagejax import shapes
+from cagejax._view import CageEdits, ViewerError
+from cagejax._view._edit import mirror_partners, quaternion_matrix
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--ignore-gpu-blocklist", "--no-sandbox"]  # fmt: skip
+VIEWPORT = {"width": 800, "height": 600}
+# viser's notice about software WebGL comes and goes on its own: keep it out of the pictures
+HIDE_NOTICES = ".mantine-Notification-root, .mantine-Notifications-root { display: none !important; }"
+
+
+# -- editing state (no server) --------------------------------------------------------------
+def test_mirror_partners_of_a_cube():
+    cube = shapes.cube()  # vertex 4 ix + 2 iy + iz
+    v = np.asarray(cube.vertices)
+    for axis, bit in ((0, 4), (1, 2), (2, 1)):
+        np.testing.assert_array_equal(mirror_partners(v, axis), np.arange(8) ^ bit)
+
+
+def test_edits_transform_mirror_undo_redo_reset():
+    cube = shapes.cube()
+    edits = CageEdits(np.asarray(cube.vertices))
+    rest = edits.vertices.copy()
+    edits.select([5])  # (+x, -y, +z)
+    edits.set_mirror("x")
+    edits.transform(translation=[0.5, 0.2, 0.1])
+    expected = rest.copy()
+    expected[5] += [0.5, 0.2, 0.1]
+    expected[1] += [-0.5, 0.2, 0.1]  # mirror partner of 5 across x = 0
+    np.testing.assert_allclose(edits.vertices, expected)
+    R = quaternion_matrix([np.cos(0.3), 0.0, 0.0, np.sin(0.3)])  # 0.6 rad about z
+    edits.set_mirror(None)
+    edits.transform([0, 1], rotation=R, center=[0.0, 0.0, 0.0])
+    np.testing.assert_allclose(edits.vertices[[0, 1]], expected[[0, 1]] @ R.T)
+    assert edits.undo() and np.allclose(edits.vertices, expected)
+    assert edits.undo() and np.allclose(edits.vertices, rest)
+    assert not edits.undo()
+    assert edits.redo() and np.allclose(edits.vertices, expected)
+    edits.reset()
+    np.testing.assert_allclose(edits.vertices, rest)
+    assert edits.undo() and np.allclose(edits.vertices, expected)  # reset is undoable
+    edits.select([2], add=True)
+    edits.select([5], add=True)  # shift-click toggles
+    assert edits.selection == [2]
+    with pytest.raises(ViewerError, match="out of range"):
+        edits.select([8])
+    with pytest.raises(ViewerError, match="NaN"):
+        edits.set(np.full((8, 3), np.nan))
+    with pytest.raises(ViewerError, match="mirror axis"):
+        edits.set_mirror("w")
+
+
+def test_vertex_on_mirror_plane_stays_on_it():
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0]])
+    edits = CageEdits(v)
+    edits.set_mirror("x")
+    edits.transform([3], translation=[0.4, 0.5, 0.0])
+    np.testing.assert_allclose(edits.vertices[3], [0.0, 1.5, 0.0])
+
+
+def test_view_rejects_bad_input_before_serving(spot):
+    mesh, cage = spot
+    with pytest.raises(cj.CagejaxError, match="unknown option"):
+        cj.view(mesh, cage, method="mvc", no_such_option=1)
+    with pytest.raises(cj.CagejaxError, match="model vertices"):
+        cj.view((np.zeros((4, 2)), np.zeros((0, 3), int)), cage)
+    c = cage.n_vertices
+    binding = cj.Binding(method="mvc", options=(), cage=cage, points=np.zeros((5, 3)),
+                         weights=np.full((5, c), 1.0 / c), extra={})  # fmt: skip
+    with pytest.raises(cj.CagejaxError, match="binding has 5 points"):
+        cj.view(mesh, cage, binding=binding)
+
+
+# -- a running editor (slow: binds Spot, starts a server and a browser) ------------------------
+@pytest.fixture(scope="module")
+def editor(spot, tmp_path_factory):
+    mesh, cage = spot
+    viewer = cj.view(mesh, cage, method="mvc", show_cage=False, output_dir=tmp_path_factory.mktemp("view"))
+    yield viewer
+    viewer.close()
+
+
+def _head_vertices(cage) -> np.ndarray:
+    """Cage vertices of Spot's head (it faces -z)."""
+    v = np.asarray(cage.vertices)
+    return np.flatnonzero(v[:, 2] < v[:, 2].min() + 0.25 * np.ptp(v[:, 2]))
+
+
+@pytest.mark.slow
+def test_server_binds_loopback_and_arrays_follow_edits(editor, spot):
+    mesh, cage = spot
+    assert editor.url.startswith("http://127.0.0.1:")
+    np.testing.assert_allclose(editor.deformed_model, mesh.vertices, atol=1e-9 * cage.diagonal())
+    editor.select(_head_vertices(cage))
+    editor.transform(translation=[0.0, 0.1 * cage.diagonal(), 0.0])
+    edited = editor.deformed_cage
+    head = _head_vertices(cage)
+    np.testing.assert_allclose(edited[head] - np.asarray(cage.vertices)[head],
+                               np.broadcast_to([0.0, 0.1 * cage.diagonal(), 0.0], (len(head), 3)),
+                               atol=1e-12 * cage.diagonal())  # fmt: skip
+    expected = np.asarray(editor.binding.deform(edited))
+    np.testing.assert_allclose(editor.deformed_model, expected, atol=1e-12 * cage.diagonal())
+    editor.undo()
+    np.testing.assert_allclose(editor.deformed_cage, np.asarray(cage.vertices))
+    np.testing.assert_allclose(editor.deformed_model, mesh.vertices, atol=1e-9 * cage.diagonal())
+    editor.select([])
+
+
+@pytest.mark.slow
+def test_files_are_written_and_read_back(editor, spot):
+    mesh, cage = spot
+    rng = np.random.default_rng(0)
+    edited = np.asarray(cage.vertices) + 0.01 * cage.diagonal() * rng.normal(size=(cage.n_vertices, 3))
+    editor.set_cage(edited)
+    model_path = editor.save_model("out/model.obj")
+    cage_path = editor.save_cage("out/cage.obj")
+    binding_path = editor.save_binding("out/binding.npz")
+    assert sorted(p.name for p in model_path.parent.iterdir()) == ["binding.npz", "cage.obj", "model.obj"]
+    np.testing.assert_allclose(cj.load_mesh(model_path).vertices, editor.deformed_model)
+    np.testing.assert_allclose(cj.load_mesh(cage_path).vertices, edited)
+    np.testing.assert_allclose(cj.load_binding(binding_path, cage=cage).weights, editor.binding.weights)
+    editor.reset()
+    editor.load_cage(cage_path)
+    np.testing.assert_allclose(editor.deformed_cage, edited)
+    with pytest.raises(cj.CagejaxError, match="vertices"):
+        cj.save_cage(model_path.parent / "small.obj", shapes.cube())
+        editor.load_cage(model_path.parent / "small.obj")
+    editor.reset()
+
+
+@pytest.mark.slow
+def test_failed_bind_keeps_the_previous_binding(editor):
+    before = editor.binding
+    future = editor.rebind("qmvc", n_samples=0)
+    with pytest.raises(ValueError, match="n_samples"):
+        future.result(timeout=120)
+    assert editor.binding is before
+    assert "n_samples" in editor.last_error
+    with pytest.raises(KeyError, match="unknown coordinate method"):
+        editor.rebind("nosuch")
+
+
+# -- the picture in a real browser ----------------------------------------------------------
+@pytest.fixture(scope="module")
+def page(editor):
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport=VIEWPORT)
+        page.goto(editor.url)
+        page.wait_for_selector("canvas", timeout=60_000)
+        page.add_style_tag(content=HIDE_NOTICES)
+        deadline = time.time() + 30
+        while not editor.server.get_clients() and time.time() < deadline:
+            time.sleep(0.1)
+        editor.server.gui.main_panel.minimize()
+        yield page
+        browser.close()
+
+
+def _screenshot(page, editor, settle: float = 1.5) -> np.ndarray:
+    """A picture of the page once the scene has settled (two equal screenshots in a row)."""
+    from io import BytesIO
+
+    from PIL import Image
+
+    editor.server.flush()
+    time.sleep(settle)
+    last = None
+    for _ in range(20):
+        image = np.asarray(Image.open(BytesIO(page.screenshot())).convert("RGB")).astype(np.int16)
+        if last is not None and np.array_equal(image, last):
+            return image
+        last = image
+        time.sleep(0.3)
+    return last
+
+
+def _foreground(image: np.ndarray) -> np.ndarray:
+    """Pixels that differ from the (white) background."""
+    return np.abs(image - 255).sum(axis=2) > 30
+
+
+def _scene_area() -> np.ndarray:
+    """The view without viser's overlays (the minimised panel at the top, the axes bottom left)."""
+    h, w = VIEWPORT["height"], VIEWPORT["width"]
+    area = np.ones((h, w), dtype=bool)
+    area[:70] = False
+    area[h - 90 :, :90] = False
+    return area
+
+
+def _project(editor, points: np.ndarray) -> np.ndarray:
+    """Pixel coordinates `(u, v)` of world points in the browser's camera (OpenCV frame)."""
+    client = next(iter(editor.server.get_clients().values()))
+    cam = client.camera
+    R = quaternion_matrix(cam.wxyz)
+    p = (np.asarray(points) - np.asarray(cam.position)) @ R
+    h, w = VIEWPORT["height"], VIEWPORT["width"]
+    f = 0.5 * h / np.tan(0.5 * cam.fov)
+    return np.stack([f * p[:, 0] / p[:, 2] + 0.5 * w, f * p[:, 1] / p[:, 2] + 0.5 * h], axis=1)
+
+
+def _splat(uv: np.ndarray, radius: int) -> np.ndarray:
+    from scipy.ndimage import binary_dilation
+
+    h, w = VIEWPORT["height"], VIEWPORT["width"]
+    mask = np.zeros((h, w), dtype=bool)
+    uv = np.round(uv).astype(int)
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    mask[uv[ok, 1], uv[ok, 0]] = True
+    return binary_dilation(mask, iterations=radius)
+
+
+@pytest.mark.slow
+def test_browser_draws_the_model(editor, page, spot):
+    mesh, _ = spot
+    image = _screenshot(page, editor)
+    fg = _foreground(image) & _scene_area()
+    model = _splat(_project(editor, mesh.vertices), 3)
+    # the model covers a good part of the view, what is drawn is where the model projects, and
+    # where it projects is drawn
+    assert 0.05 < fg.mean() < 0.7, fg.mean()
+    assert (fg & ~model).sum() < 0.02 * fg.sum(), ((fg & ~model).sum(), fg.sum())
+    assert (fg & model).sum() > 0.8 * (model & _scene_area()).sum()
+    # shaded in the model's colour (warm: red > blue)
+    drawn = image[fg & model]
+    assert np.median(drawn[:, 0] - drawn[:, 2]) > 10
+
+
+@pytest.mark.slow
+def test_browser_picture_changes_only_where_the_model_moved(editor, page, spot):
+    mesh, cage = spot
+    before = _screenshot(page, editor)
+    head = _head_vertices(cage)
+    editor.select(head)
+    editor.transform(translation=[0.0, 0.12 * cage.diagonal(), 0.0])
+    editor.select([])  # no gizmo in the picture
+    after = _screenshot(page, editor)
+    np.testing.assert_allclose(editor.deformed_model, np.asarray(editor.binding.deform(editor.deformed_cage)),
+                               atol=1e-12 * cage.diagonal())  # fmt: skip
+    changed = (np.abs(after - before).sum(axis=2) > 30) & _scene_area()
+    uv0, uv1 = _project(editor, mesh.vertices), _project(editor, editor.deformed_model)
+    moved = np.linalg.norm(uv1 - uv0, axis=1) > 1.0
+    assert moved.any() and not moved.all()
+    where_moved = _splat(np.concatenate([uv0[moved], uv1[moved]]), 4)
+    assert changed.sum() > 500, changed.sum()
+    assert (changed & ~where_moved).sum() < 0.02 * changed.sum(), ((changed & ~where_moved).sum(), changed.sum())
+    still = _splat(uv0[np.linalg.norm(uv1 - uv0, axis=1) < 0.2], 1) & ~where_moved
+    assert still.sum() > 1000 and (changed & still).sum() < 0.01 * still.sum()
+    editor.reset()
+    back = _screenshot(page, editor)
+    assert (np.abs(back - before).sum(axis=2) > 30).sum() < 0.01 * changed.sum()
+
+
+@pytest.mark.slow
+def test_browser_influence_map_shows_weights(editor, page, spot):
+    mesh, cage = spot
+    head = _head_vertices(cage)
+    editor.select([int(head[0])])
+    editor.set_color_mode("influence")
+    image = _screenshot(page, editor)
+    w = np.asarray(editor.binding.weights[:, head[0]])
+    uv = _project(editor, mesh.vertices)
+    strong, weak = _splat(uv[w > 0.5 * w.max()], 2), _splat(uv[w < 0.02 * w.max()], 2)
+    fg = _foreground(image)
+    red = image[fg & strong & ~weak]
+    assert len(red) > 20 and np.median(red[:, 0] - red[:, 2]) > 60  # red where the weight is large
+    editor.set_color_mode("shaded")
+    editor.select([])
+
+
+@pytest.mark.slow
+def test_browser_undo_button(editor, page, spot):
+    _, cage = spot
+    editor.transform(np.arange(cage.n_vertices), translation=[0.05 * cage.diagonal(), 0.0, 0.0])
+    editor.server.gui.main_panel.expand()
+    page.get_by_role("button", name="Undo").click(timeout=10_000)
+    deadline = time.time() + 10
+    while time.time() < deadline and not np.allclose(editor.deformed_cage, np.asarray(cage.vertices)):
+        time.sleep(0.1)
+    np.testing.assert_allclose(editor.deformed_cage, np.asarray(cage.vertices))
+    editor.server.gui.main_panel.minimize()
+
+
+# -- the command line -----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def small_files(tmp_path_factory):
+    import trimesh
+
+    root = tmp_path_factory.mktemp("view_cli")
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.6)
+    cj.save_mesh(root / "ball.obj", sphere.vertices, sphere.faces)
+    cj.save_cage(root / "cube.obj", shapes.cube())
+    return root
+
+
+def test_cli_bad_input_fails_before_serving(small_files, capsys):
+    from cagejax.cli import main
+
+    assert main(["view", str(small_files / "ball.obj"), str(small_files / "missing.obj"), "--no-browser"]) == 1
+    assert "no such mesh file" in capsys.readouterr().err
+    args = ["view", str(small_files / "ball.obj"), str(small_files / "cube.obj"), "--no-browser"]
+    assert main([*args, "-m", "nosuch"]) == 1
+    assert "unknown coordinate method" in capsys.readouterr().err
+    assert main([*args, "-O", "bogus=1"]) == 1
+    assert "unknown option" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_serves_and_stops_on_ctrl_c(small_files):
+    env = {**os.environ, "PYTHONPATH": str(Path(cj.__file__).parents[1])}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cagejax", "view", str(small_files / "ball.obj"), str(small_files / "cube.obj"),
+         "--no-browser"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        assert "serving http://127.0.0.1:" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
+        import urllib.request
+
+        url = line.split("serving ")[1].split()[0]
+        with urllib.request.urlopen(url, timeout=30) as response:
+            assert response.status == 200
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+        assert "stopped" in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
