@@ -11,7 +11,6 @@ from . import cages as cages
 from . import coordinates as coordinates
 from . import fit as fit
 from . import viz as viz
-from ._view import view as view
 from ._binding import Binding as Binding
 from ._binding import BindingError as BindingError
 from ._binding import bind as bind
@@ -39,6 +38,7 @@ from ._registry import MethodProperties as MethodProperties
 from ._registry import get_method as get_method
 from ._registry import methods as methods
 from ._registry import register as register
+from ._view import view as view
 
 try:
     __version__ = version("cagejax")

@@ -18,15 +18,21 @@ def _cmd_view(args) -> int:
             raise ValueError("--option cannot be combined with --binding (the binding fixes the method)")
         binding = load_binding(args.binding, cage=cage)
         if binding.n_points != mesh.vertices.shape[0]:
-            raise ValueError(
-                f"binding {args.binding} has {binding.n_points} points, the model has {mesh.vertices.shape[0]}"
-            )
+            n = mesh.vertices.shape[0]
+            raise ValueError(f"binding {args.binding} has {binding.n_points} points, the model has {n}")
     else:
         binding = _bind(args, mesh, cage)
     if args.port is not None and not 0 < args.port < 65536:
         raise ValueError(f"--port must be in 1..65535, got {args.port}")
-    viewer = view(mesh, cage, binding=binding, port=args.port, open_browser=not args.no_browser,
-                  output_dir=args.output_dir, up=args.up)  # fmt: skip
+    viewer = view(
+        mesh,
+        cage,
+        binding=binding,
+        port=args.port,
+        open_browser=not args.no_browser,
+        output_dir=args.output_dir,
+        up=args.up,
+    )
     print(f"cagejax view: serving {viewer.url} (Ctrl-C stops)", flush=True)
     try:
         while True:
@@ -45,7 +51,9 @@ def register(sub) -> None:
     p.add_argument("--binding", "-b", help="reuse a binding file from `cagejax bind`")
     p.add_argument("--port", "-p", type=int, default=None, help="port on 127.0.0.1 (default: a free one)")
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
-    p.add_argument("--up", default="+y", choices=["+x", "-x", "+y", "-y", "+z", "-z"], help="up axis of the model")
+    p.add_argument(
+        "--up", default="+y", choices=["+x", "-x", "+y", "-y", "+z", "-z"], help="up axis of the model"
+    )
     p.add_argument("--output-dir", default=".", help="folder for the panel's saved files (default: .)")
     _add_bind_arguments(p)
     p.set_defaults(func=_cmd_view)

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -17,8 +18,13 @@ from cagejax._view import CageEdits, ViewerError
 from cagejax._view._edit import mirror_partners, quaternion_matrix
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                 "--ignore-gpu-blocklist", "--no-sandbox"]  # fmt: skip
+CHROMIUM_ARGS = [
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--ignore-gpu-blocklist",
+    "--no-sandbox",
+]
 VIEWPORT = {"width": 800, "height": 600}
 # viser's notice about software WebGL comes and goes on its own: keep it out of the pictures
 HIDE_NOTICES = ".mantine-Notification-root, .mantine-Notifications-root { display: none !important; }"
@@ -80,8 +86,14 @@ def test_view_rejects_bad_input_before_serving(spot):
     with pytest.raises(cj.CagejaxError, match="model vertices"):
         cj.view((np.zeros((4, 2)), np.zeros((0, 3), int)), cage)
     c = cage.n_vertices
-    binding = cj.Binding(method="mvc", options=(), cage=cage, points=np.zeros((5, 3)),
-                         weights=np.full((5, c), 1.0 / c), extra={})  # fmt: skip
+    binding = cj.Binding(
+        method="mvc",
+        options=(),
+        cage=cage,
+        points=jnp.zeros((5, 3)),
+        weights=jnp.full((5, c), 1.0 / c),
+        extra={},
+    )
     with pytest.raises(cj.CagejaxError, match="binding has 5 points"):
         cj.view(mesh, cage, binding=binding)
 
@@ -110,9 +122,11 @@ def test_server_binds_loopback_and_arrays_follow_edits(editor, spot):
     editor.transform(translation=[0.0, 0.1 * cage.diagonal(), 0.0])
     edited = editor.deformed_cage
     head = _head_vertices(cage)
-    np.testing.assert_allclose(edited[head] - np.asarray(cage.vertices)[head],
-                               np.broadcast_to([0.0, 0.1 * cage.diagonal(), 0.0], (len(head), 3)),
-                               atol=1e-12 * cage.diagonal())  # fmt: skip
+    np.testing.assert_allclose(
+        edited[head] - np.asarray(cage.vertices)[head],
+        np.broadcast_to([0.0, 0.1 * cage.diagonal(), 0.0], (len(head), 3)),
+        atol=1e-12 * cage.diagonal(),
+    )
     expected = np.asarray(editor.binding.deform(edited))
     np.testing.assert_allclose(editor.deformed_model, expected, atol=1e-12 * cage.diagonal())
     editor.undo()
@@ -184,9 +198,9 @@ def _screenshot(page, editor, settle: float = 1.5) -> np.ndarray:
     editor.server.flush()
     time.sleep(settle)
     last = None
-    for _ in range(20):
+    for _ in range(10):
         image = np.asarray(Image.open(BytesIO(page.screenshot())).convert("RGB")).astype(np.int16)
-        if last is not None and np.array_equal(image, last):
+        if last is not None and (np.abs(image - last).sum(axis=2) > 30).sum() < 20:
             return image
         last = image
         time.sleep(0.3)
@@ -218,15 +232,17 @@ def _project(editor, points: np.ndarray) -> np.ndarray:
     return np.stack([f * p[:, 0] / p[:, 2] + 0.5 * w, f * p[:, 1] / p[:, 2] + 0.5 * h], axis=1)
 
 
-def _splat(uv: np.ndarray, radius: int) -> np.ndarray:
+def _raster(uv: np.ndarray, faces: np.ndarray, radius: int = 2) -> np.ndarray:
+    """Pixels covered by the projected triangles `uv[faces]`, grown by `radius` pixels."""
+    from PIL import Image, ImageDraw
     from scipy.ndimage import binary_dilation
 
-    h, w = VIEWPORT["height"], VIEWPORT["width"]
-    mask = np.zeros((h, w), dtype=bool)
-    uv = np.round(uv).astype(int)
-    ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    mask[uv[ok, 1], uv[ok, 0]] = True
-    return binary_dilation(mask, iterations=radius)
+    canvas = Image.new("1", (VIEWPORT["width"], VIEWPORT["height"]), 0)
+    draw = ImageDraw.Draw(canvas)
+    for tri in uv[faces]:
+        draw.polygon([tuple(p) for p in tri], fill=1, outline=1)
+    mask = np.asarray(canvas, dtype=bool)
+    return binary_dilation(mask, iterations=radius) if radius else mask
 
 
 @pytest.mark.slow
@@ -234,12 +250,12 @@ def test_browser_draws_the_model(editor, page, spot):
     mesh, _ = spot
     image = _screenshot(page, editor)
     fg = _foreground(image) & _scene_area()
-    model = _splat(_project(editor, mesh.vertices), 3)
+    model = _raster(_project(editor, mesh.vertices), mesh.faces)
     # the model covers a good part of the view, what is drawn is where the model projects, and
     # where it projects is drawn
     assert 0.05 < fg.mean() < 0.7, fg.mean()
     assert (fg & ~model).sum() < 0.02 * fg.sum(), ((fg & ~model).sum(), fg.sum())
-    assert (fg & model).sum() > 0.8 * (model & _scene_area()).sum()
+    assert (fg & model).sum() > 0.9 * (model & _scene_area()).sum()
     # shaded in the model's colour (warm: red > blue)
     drawn = image[fg & model]
     assert np.median(drawn[:, 0] - drawn[:, 2]) > 10
@@ -254,16 +270,23 @@ def test_browser_picture_changes_only_where_the_model_moved(editor, page, spot):
     editor.transform(translation=[0.0, 0.12 * cage.diagonal(), 0.0])
     editor.select([])  # no gizmo in the picture
     after = _screenshot(page, editor)
-    np.testing.assert_allclose(editor.deformed_model, np.asarray(editor.binding.deform(editor.deformed_cage)),
-                               atol=1e-12 * cage.diagonal())  # fmt: skip
+    np.testing.assert_allclose(
+        editor.deformed_model,
+        np.asarray(editor.binding.deform(editor.deformed_cage)),
+        atol=1e-12 * cage.diagonal(),
+    )
     changed = (np.abs(after - before).sum(axis=2) > 30) & _scene_area()
     uv0, uv1 = _project(editor, mesh.vertices), _project(editor, editor.deformed_model)
     moved = np.linalg.norm(uv1 - uv0, axis=1) > 1.0
     assert moved.any() and not moved.all()
-    where_moved = _splat(np.concatenate([uv0[moved], uv1[moved]]), 4)
+    faces = mesh.faces[moved[mesh.faces].any(axis=1)]  # triangles with a vertex that moved on screen
+    where_moved = _raster(uv0, faces) | _raster(uv1, faces)
     assert changed.sum() > 500, changed.sum()
-    assert (changed & ~where_moved).sum() < 0.02 * changed.sum(), ((changed & ~where_moved).sum(), changed.sum())
-    still = _splat(uv0[np.linalg.norm(uv1 - uv0, axis=1) < 0.2], 1) & ~where_moved
+    assert (changed & ~where_moved).sum() < 0.02 * changed.sum(), (
+        (changed & ~where_moved).sum(),
+        changed.sum(),
+    )
+    still = _raster(uv0, mesh.faces, 0) & ~where_moved  # the part of the model that stayed
     assert still.sum() > 1000 and (changed & still).sum() < 0.01 * still.sum()
     editor.reset()
     back = _screenshot(page, editor)
@@ -279,7 +302,8 @@ def test_browser_influence_map_shows_weights(editor, page, spot):
     image = _screenshot(page, editor)
     w = np.asarray(editor.binding.weights[:, head[0]])
     uv = _project(editor, mesh.vertices)
-    strong, weak = _splat(uv[w > 0.5 * w.max()], 2), _splat(uv[w < 0.02 * w.max()], 2)
+    strong = _raster(uv, mesh.faces[(w[mesh.faces] > 0.5 * w.max()).all(axis=1)], 0)
+    weak = _raster(uv, mesh.faces[(w[mesh.faces] < 0.05 * w.max()).any(axis=1)], 2)
     fg = _foreground(image)
     red = image[fg & strong & ~weak]
     assert len(red) > 20 and np.median(red[:, 0] - red[:, 2]) > 60  # red where the weight is large
@@ -315,7 +339,9 @@ def small_files(tmp_path_factory):
 def test_cli_bad_input_fails_before_serving(small_files, capsys):
     from cagejax.cli import main
 
-    assert main(["view", str(small_files / "ball.obj"), str(small_files / "missing.obj"), "--no-browser"]) == 1
+    assert (
+        main(["view", str(small_files / "ball.obj"), str(small_files / "missing.obj"), "--no-browser"]) == 1
+    )
     assert "no such mesh file" in capsys.readouterr().err
     args = ["view", str(small_files / "ball.obj"), str(small_files / "cube.obj"), "--no-browser"]
     assert main([*args, "-m", "nosuch"]) == 1
@@ -326,22 +352,31 @@ def test_cli_bad_input_fails_before_serving(small_files, capsys):
 
 @pytest.mark.slow
 def test_cli_serves_and_stops_on_ctrl_c(small_files):
-    env = {**os.environ, "PYTHONPATH": str(Path(cj.__file__).parents[1])}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "cagejax", "view", str(small_files / "ball.obj"), str(small_files / "cube.obj"),
-         "--no-browser"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-    )  # fmt: skip
-    try:
-        line = proc.stdout.readline()
-        assert "serving http://127.0.0.1:" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
-        import urllib.request
+    import urllib.request
 
-        url = line.split("serving ")[1].split()[0]
-        with urllib.request.urlopen(url, timeout=30) as response:
-            assert response.status == 200
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
-        assert "stopped" in proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    env = {**os.environ, "PYTHONPATH": str(Path(cj.__file__).parents[1])}
+    args = [
+        sys.executable,
+        "-m",
+        "cagejax",
+        "view",
+        str(small_files / "ball.obj"),
+        str(small_files / "cube.obj"),
+        "--no-browser",
+    ]
+    with subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env) as proc:
+        try:
+            line = proc.stdout.readline()
+            assert "serving http://127.0.0.1:" in line, (
+                line,
+                proc.stderr.read() if proc.poll() is not None else "",
+            )
+            url = line.split("serving ")[1].split()[0]
+            with urllib.request.urlopen(url, timeout=30) as response:
+                assert response.status == 200
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(timeout=30) == 0
+            assert "stopped" in proc.stderr.read()
+        finally:
+            if proc.poll() is None:
+                proc.kill()

@@ -4,7 +4,9 @@ live posing through `Binding.deform` (jit-compiled once per binding)."""
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import functools
+import io
 import os
 import threading
 import time
@@ -68,7 +70,9 @@ def _as_mesh(model) -> tuple[np.ndarray, np.ndarray]:
         if f.ndim != 2 or f.shape[1] != 3 or (f.size and (f.min() < 0 or f.max() >= len(v))):
             raise ViewerError(f"model faces must be (f, 3) indices into the {len(v)} vertices")
         return v, f
-    raise ViewerError(f"model must be a Mesh, a file path or a (vertices, faces) tuple, got {type(model).__name__}")
+    raise ViewerError(
+        f"model must be a Mesh, a file path or a (vertices, faces) tuple, got {type(model).__name__}"
+    )
 
 
 def _as_cage(cage) -> Cage:
@@ -78,8 +82,10 @@ def _as_cage(cage) -> Cage:
         return load_cage(cage)
     if isinstance(cage, tuple) and len(cage) in (2, 3):
         return Cage(*cage)
-    raise ViewerError(f"cage must be a Cage, a file path or a (vertices, triangles[, quads]) tuple, "
-                      f"got {type(cage).__name__}")  # fmt: skip
+    raise ViewerError(
+        f"cage must be a Cage, a file path or a (vertices, triangles[, quads]) tuple, "
+        f"got {type(cage).__name__}"
+    )
 
 
 def _parse_option_text(text: str) -> dict:
@@ -115,9 +121,21 @@ class Viewer:
     `rebind(method, **options)` runs in a worker thread. `close()` stops the server.
     """
 
-    def __init__(self, vertices, faces, cage: Cage, binding: Binding, *, host: str = "127.0.0.1",
-                 port: int | None = None, up: str = "+y", show_cage: bool = True, flat_shading: bool = False,
-                 output_dir: str | os.PathLike = ".", verbose: bool = False):  # fmt: skip
+    def __init__(
+        self,
+        vertices,
+        faces,
+        cage: Cage,
+        binding: Binding,
+        *,
+        host: str = "127.0.0.1",
+        port: int | None = None,
+        up: str = "+y",
+        show_cage: bool = True,
+        flat_shading: bool = False,
+        output_dir: str | os.PathLike = ".",
+        verbose: bool = False,
+    ):
         import viser
 
         self._lock = threading.RLock()
@@ -130,7 +148,9 @@ class Viewer:
         self._model_diag = float(np.linalg.norm(self._rest_vertices.max(0) - self._rest_vertices.min(0)))
         self._edits = CageEdits(np.asarray(cage.vertices, dtype=np.float64))
         self._binding = binding
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cagejax-bind")
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="cagejax-bind"
+        )
         self._bind_future: concurrent.futures.Future | None = None
         self.last_error: str | None = None
         self.color_mode = "shaded"
@@ -139,7 +159,9 @@ class Viewer:
         self._closed = False
         self._deformed_model = self._pose(self._edits.vertices)
 
-        self.server = viser.ViserServer(host=host, port=0 if port is None else int(port), verbose=verbose)
+        self._verbose = verbose
+        with self._quiet():  # viser prints a banner whatever `verbose` says
+            self.server = viser.ViserServer(host=host, port=0 if port is None else int(port), verbose=verbose)
         self.port = int(self.server.get_port())
         self.host = host
         self.url = f"http://{host}:{self.port}"
@@ -147,6 +169,9 @@ class Viewer:
         self._build_scene(show_cage, flat_shading)
         self._build_gui(show_cage, flat_shading)
         self.server.on_client_connect(self._on_connect)
+
+    def _quiet(self):
+        return contextlib.nullcontext() if self._verbose else contextlib.redirect_stdout(io.StringIO())
 
     # -- posing -----------------------------------------------------------------------------
     def _pose(self, cage_vertices: np.ndarray) -> np.ndarray:
@@ -189,19 +214,37 @@ class Viewer:
         scene = self.server.scene
         scene.world_axes.visible = False
         v = self._deformed_model.astype(np.float32)
-        self._mesh = scene.add_mesh_simple("/model", v, self._faces.astype(np.uint32), color=MODEL_COLOR,
-                                           flat_shading=flat_shading, side="double")  # fmt: skip
+        self._mesh = scene.add_mesh_simple(
+            "/model",
+            v,
+            self._faces.astype(np.uint32),
+            color=MODEL_COLOR,
+            flat_shading=flat_shading,
+            side="double",
+        )
         self._colored = None
         self._bad_faces = None
         c = self._edits.vertices.astype(np.float32)
-        self._lines = scene.add_line_segments("/cage/edges", c[self._edge_index], CAGE_COLOR,
-                                              thickness=2.0, thickness_units="screen", visible=show_cage)  # fmt: skip
+        self._lines = scene.add_line_segments(
+            "/cage/edges",
+            c[self._edge_index],
+            CAGE_COLOR,
+            thickness=2.0,
+            thickness_units="screen",
+            visible=show_cage,
+        )
         sv, sf = _icosphere(0.012 * self._diag)
         n = len(c)
         self._points = scene.add_batched_meshes_simple(
-            "/cage/vertices", sv, sf, np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), c,
-            batched_colors=np.tile(np.array(CAGE_COLOR, np.uint8), (n, 1)), visible=show_cage, lod="off",
-        )  # fmt: skip
+            "/cage/vertices",
+            sv,
+            sf,
+            np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+            c,
+            batched_colors=np.tile(np.array(CAGE_COLOR, np.uint8), (n, 1)),
+            visible=show_cage,
+            lod="off",
+        )
         self._points.on_click(lambda event: self._clicked(event, add=False))
         self._points.on_click(modifier="shift")(lambda event: self._clicked(event, add=True))
         self._gizmo = None
@@ -287,12 +330,15 @@ class Viewer:
             sel = self._edits.selection
             if not sel:
                 return np.tile(np.array(MODEL_COLOR, np.uint8), (len(self._rest_vertices), 1)), (
-                    "Influence map: select a cage vertex.")  # fmt: skip
+                    "Influence map: select a cage vertex."
+                )
             i = sel[-1]
             w = np.asarray(self._binding.weights[:, i])
             colors, m = _fields.influence_colors(w)
-            return colors, (f"Influence of cage vertex {i} ({self._binding.method}): blue < 0 < red, "
-                            f"range ±{m:.3g}; min weight {w.min():.3g}")  # fmt: skip
+            return colors, (
+                f"Influence of cage vertex {i} ({self._binding.method}): blue < 0 < red, "
+                f"range ±{m:.3g}; min weight {w.min():.3g}"
+            )
         if mode == "magnitude":
             colors, top = _fields.magnitude_colors(self._rest_vertices, self._deformed_model, self._diag)
             return colors, f"Deformation magnitude |V' - V| / cage diagonal: 0 (dark) to {top:.3g} (yellow)"
@@ -307,7 +353,9 @@ class Viewer:
     def _quality(self) -> dict:
         key = self._edits.vertices.tobytes()
         if self._quality_cache is None or self._quality_cache[0] != key:
-            report = _fields.quality_view(self._edits.vertices, self._cage_tris, self._deformed_model, self._faces)
+            report = _fields.quality_view(
+                self._edits.vertices, self._cage_tris, self._deformed_model, self._faces
+            )
             self._quality_cache = (key, report)
         return self._quality_cache[1]
 
@@ -326,8 +374,13 @@ class Viewer:
                 bad = self._cage_tris[faces]
         if bad is not None:
             self._bad_faces = self.server.scene.add_mesh_simple(
-                "/cage/bad_faces", self._edits.vertices.astype(np.float32), bad.astype(np.uint32),
-                color=BAD_FACE_COLOR, opacity=0.6, side="double")  # fmt: skip
+                "/cage/bad_faces",
+                self._edits.vertices.astype(np.float32),
+                bad.astype(np.uint32),
+                color=BAD_FACE_COLOR,
+                opacity=0.6,
+                side="double",
+            )
         elif self._bad_faces is not None:
             self._bad_faces.remove()
             self._bad_faces = None
@@ -435,7 +488,9 @@ class Viewer:
 
         vertices, _ = _read_polygons(self._path(path))
         if vertices.shape != (self._edits.n, 3):
-            raise ViewerError(f"{path}: deformed cage has {len(vertices)} vertices, the rest cage has {self._edits.n}")
+            raise ViewerError(
+                f"{path}: deformed cage has {len(vertices)} vertices, the rest cage has {self._edits.n}"
+            )
         self.set_cage(vertices)
 
     def screenshot(self, path, *, client=None, height: int | None = None, width: int | None = None) -> Path:
@@ -473,17 +528,22 @@ class Viewer:
         start = time.perf_counter()
         try:
             binding = bind(self._rest_vertices, self._cage, method=method, progress=False, **options)
-            _pose_fn()(binding, jnp.asarray(self._edits.rest, dtype=binding.weights.dtype)).block_until_ready()
+            _pose_fn()(
+                binding, jnp.asarray(self._edits.rest, dtype=binding.weights.dtype)
+            ).block_until_ready()
         except Exception as err:
             with self._lock:
                 self.last_error = f"{method}: {err}"
-                self._gui_bind_status.content = f"**Bind failed** ({method}): {err}  \nkept {self._binding.method}"
+                self._gui_bind_status.content = (
+                    f"**Bind failed** ({method}): {err}  \nkept {self._binding.method}"
+                )
             raise
         with self._lock:
             self._binding = binding
             self.last_error = None
-            self._gui_bind_status.content = (
-                f"bound **{method}** in {time.perf_counter() - start:.2f} s ({len(self._rest_vertices)} points)")
+            elapsed = time.perf_counter() - start
+            n = len(self._rest_vertices)
+            self._gui_bind_status.content = f"bound **{method}** in {elapsed:.2f} s ({n} points)"
             if self._gui_method.value != method:
                 self._gui_method.value = method
             self._refresh()
@@ -513,7 +573,11 @@ class Viewer:
 
     def _status_edit(self) -> None:
         sel = self._edits.selection
-        text = f"selected: {sel[:12]}{' ...' if len(sel) > 12 else ''}" if sel else "click a cage vertex (shift: add)"
+        text = (
+            f"selected: {sel[:12]}{' ...' if len(sel) > 12 else ''}"
+            if sel
+            else "click a cage vertex (shift: add)"
+        )
         self._gui_selection.content = text
         self._gui_undo.disabled = not self._edits.can_undo
         self._gui_redo.disabled = not self._edits.can_redo
@@ -523,15 +587,22 @@ class Viewer:
         gui.configure_theme(show_share_button=False, control_width="medium")
         g = self._guarded
         with gui.add_folder("Coordinates"):
-            self._gui_method = gui.add_dropdown("Method", tuple(methods()), initial_value=self._binding.method)
+            self._gui_method = gui.add_dropdown(
+                "Method", tuple(methods()), initial_value=self._binding.method
+            )
             opts = ", ".join(f"{k}={v}" for k, v in self._binding.options)
             self._gui_options = gui.add_text("Options", initial_value=opts, hint="key=value, comma separated")
             self._gui_method.on_update(g(lambda _: setattr(self._gui_options, "value", "")))
             bind_button = gui.add_button("Bind")
             self._gui_bind_progress = gui.add_progress_bar(100.0, animated=True, visible=False)
             self._gui_bind_status = gui.add_markdown(f"bound **{self._binding.method}**")
-            bind_button.on_click(g(lambda _: self.rebind(self._gui_method.value,
-                                                         **_parse_option_text(self._gui_options.value))))  # fmt: skip
+            bind_button.on_click(
+                g(
+                    lambda _: self.rebind(
+                        self._gui_method.value, **_parse_option_text(self._gui_options.value)
+                    )
+                )
+            )
         with gui.add_folder("Edit"):
             self._gui_selection = gui.add_markdown("")
             self._gui_undo = gui.add_button("Undo", disabled=True)
@@ -543,8 +614,13 @@ class Viewer:
             self._gui_redo.on_click(g(lambda _: self.redo()))
             reset.on_click(g(lambda _: self.reset()))
             clear.on_click(g(lambda _: self.select([])))
-            self._gui_mirror.on_update(g(lambda _: self.set_mirror(None if self._gui_mirror.value == "off"
-                                                                     else self._gui_mirror.value)))  # fmt: skip
+            self._gui_mirror.on_update(
+                g(
+                    lambda _: self.set_mirror(
+                        None if self._gui_mirror.value == "off" else self._gui_mirror.value
+                    )
+                )
+            )
         with gui.add_folder("View"):
             self._gui_color = gui.add_dropdown("Colour", COLOR_MODES, initial_value="shaded")
             self._gui_color.on_update(g(lambda _: self.set_color_mode(self._gui_color.value)))
@@ -559,16 +635,23 @@ class Viewer:
             self._gui_legend = gui.add_markdown("")
         with gui.add_folder("Files", expand_by_default=False):
             model_path = gui.add_text("Model", initial_value="deformed_model.obj")
-            gui.add_button("Save deformed model").on_click(g(lambda _: self._saved(self.save_model(model_path.value))))
+            gui.add_button("Save deformed model").on_click(
+                g(lambda _: self._saved(self.save_model(model_path.value)))
+            )
             cage_path = gui.add_text("Cage", initial_value="deformed_cage.obj")
-            gui.add_button("Save deformed cage").on_click(g(lambda _: self._saved(self.save_cage(cage_path.value))))
+            gui.add_button("Save deformed cage").on_click(
+                g(lambda _: self._saved(self.save_cage(cage_path.value)))
+            )
             binding_path = gui.add_text("Binding", initial_value="binding.npz")
-            gui.add_button("Save binding").on_click(g(lambda _: self._saved(self.save_binding(binding_path.value))))
+            gui.add_button("Save binding").on_click(
+                g(lambda _: self._saved(self.save_binding(binding_path.value)))
+            )
             load_path = gui.add_text("Load cage", initial_value="deformed_cage.obj")
             gui.add_button("Load deformed cage").on_click(g(lambda _: self.load_cage(load_path.value)))
             shot_path = gui.add_text("Screenshot", initial_value="screenshot.png")
             gui.add_button("Screenshot").on_click(
-                g(lambda event: self._saved(self.screenshot(shot_path.value, client=event.client))))
+                g(lambda event: self._saved(self.screenshot(shot_path.value, client=event.client)))
+            )
             self._gui_saved = gui.add_markdown("")
         self._gui_message = gui.add_markdown("")
         self._status_edit()
@@ -583,7 +666,8 @@ class Viewer:
             return
         self._closed = True
         self._executor.shutdown(wait=False, cancel_futures=True)
-        self.server.stop()
+        with self._quiet():
+            self.server.stop()
 
     def __enter__(self) -> Viewer:
         return self
@@ -598,10 +682,22 @@ class Viewer:
         return f"Viewer({self.url}, method={self._binding.method!r}, closed={self._closed})"
 
 
-def view(model, cage, method: str = "mvc", *, binding: Binding | str | os.PathLike | None = None,
-         port: int | None = None, host: str = "127.0.0.1", open_browser: bool = False, up: str = "+y",
-         show_cage: bool = True, flat_shading: bool = False, output_dir: str | os.PathLike = ".",
-         verbose: bool = False, **options) -> Viewer:  # fmt: skip
+def view(
+    model,
+    cage,
+    method: str = "mvc",
+    *,
+    binding: Binding | str | os.PathLike | None = None,
+    port: int | None = None,
+    host: str = "127.0.0.1",
+    open_browser: bool = False,
+    up: str = "+y",
+    show_cage: bool = True,
+    flat_shading: bool = False,
+    output_dir: str | os.PathLike = ".",
+    verbose: bool = False,
+    **options,
+) -> Viewer:
     """Start the interactive cage editor in the browser (viser) and return its `Viewer` handle.
 
     **Arguments:**
@@ -620,23 +716,37 @@ def view(model, cage, method: str = "mvc", *, binding: Binding | str | os.PathLi
     cage = _as_cage(cage)
     if binding is not None:
         if options:
-            raise ViewerError(f"options {sorted(options)} given with a binding; bind options come from the binding")
+            raise ViewerError(
+                f"options {sorted(options)} given with a binding; bind options come from the binding"
+            )
         if not isinstance(binding, Binding):
             binding = load_binding(binding, cage=cage)
         binding.check_cage(cage)
         if binding.n_points != len(vertices):
-            raise ViewerError(f"binding has {binding.n_points} points, the model has {len(vertices)} vertices")
+            raise ViewerError(
+                f"binding has {binding.n_points} points, the model has {len(vertices)} vertices"
+            )
     else:
         unknown = sorted(set(options) - set(get_method(method).options))
         if unknown:
             allowed = ", ".join(sorted(get_method(method).options)) or "none"
             raise OptionError(f"unknown option(s) {unknown} for method {method!r}; allowed: {allowed}")
         binding = bind(vertices, cage, method=method, progress=False, **options)
-    viewer = Viewer(vertices, faces, cage, binding, host=host, port=port, up=up, show_cage=show_cage,
-                    flat_shading=flat_shading, output_dir=output_dir, verbose=verbose)  # fmt: skip
+    viewer = Viewer(
+        vertices,
+        faces,
+        cage,
+        binding,
+        host=host,
+        port=port,
+        up=up,
+        show_cage=show_cage,
+        flat_shading=flat_shading,
+        output_dir=output_dir,
+        verbose=verbose,
+    )
     if open_browser:
         import webbrowser
 
         webbrowser.open(viewer.url)
     return viewer
-
