@@ -98,7 +98,7 @@ def test_view_rejects_bad_input_before_serving(spot):
         cj.view(mesh, cage, binding=binding)
 
 
-# -- a running editor (slow: binds Spot, starts a server and a browser) ------------------------
+# -- a running editor: Spot bound with MVC, a server, a headless Chromium ---------------------
 @pytest.fixture(scope="module")
 def editor(spot, tmp_path_factory):
     mesh, cage = spot
@@ -113,7 +113,6 @@ def _head_vertices(cage) -> np.ndarray:
     return np.flatnonzero(v[:, 2] < v[:, 2].min() + 0.25 * np.ptp(v[:, 2]))
 
 
-@pytest.mark.slow
 def test_server_binds_loopback_and_arrays_follow_edits(editor, spot):
     mesh, cage = spot
     assert editor.url.startswith("http://127.0.0.1:")
@@ -157,7 +156,6 @@ def test_files_are_written_and_read_back(editor, spot):
     editor.reset()
 
 
-@pytest.mark.slow
 def test_failed_bind_keeps_the_previous_binding(editor):
     before = editor.binding
     future = editor.rebind("qmvc", n_samples=0)
@@ -189,7 +187,7 @@ def page(editor):
         browser.close()
 
 
-def _screenshot(page, editor, settle: float = 1.5) -> np.ndarray:
+def _screenshot(page, editor, settle: float = 1.0) -> np.ndarray:
     """A picture of the page once the scene has settled (two equal screenshots in a row)."""
     from io import BytesIO
 
@@ -245,7 +243,6 @@ def _raster(uv: np.ndarray, faces: np.ndarray, radius: int = 2) -> np.ndarray:
     return binary_dilation(mask, iterations=radius) if radius else mask
 
 
-@pytest.mark.slow
 def test_browser_draws_the_model(editor, page, spot):
     mesh, _ = spot
     image = _screenshot(page, editor)
@@ -261,7 +258,6 @@ def test_browser_draws_the_model(editor, page, spot):
     assert np.median(drawn[:, 0] - drawn[:, 2]) > 10
 
 
-@pytest.mark.slow
 def test_browser_picture_changes_only_where_the_model_moved(editor, page, spot):
     mesh, cage = spot
     before = _screenshot(page, editor)

@@ -32,11 +32,17 @@ SELECTED_COLOR = (230, 60, 30)
 BAD_FACE_COLOR = (230, 30, 30)
 
 
+def _pose_and_display(binding: Binding, vertices):
+    out = binding.deform(vertices)
+    return out, out.astype(jnp.float32), jnp.all(jnp.isfinite(out))
+
+
 @functools.cache
 def _pose_fn():
-    """`binding.deform` jitted with the binding as an argument: one compilation per binding
-    structure (method and shapes), reused by every edit and by every rebind of that method."""
-    return jax.jit(lambda binding, vertices: binding.deform(vertices))
+    """`binding.deform` jitted with the binding as an argument (one compilation per binding
+    structure: method and shapes, reused by every edit and every rebind of that method); also
+    returns the float32 copy the browser gets and whether every vertex is finite."""
+    return jax.jit(_pose_and_display)
 
 
 def _atomic_write(path: str | os.PathLike, write) -> Path:
@@ -157,7 +163,7 @@ class Viewer:
         self.output_dir = Path(output_dir)
         self._quality_cache: tuple[bytes, dict] | None = None
         self._closed = False
-        self._deformed_model = self._pose(self._edits.vertices)
+        self._display = self._pose(self._edits.vertices)
 
         self._verbose = verbose
         with self._quiet():  # viser prints a banner whatever `verbose` says
@@ -175,12 +181,13 @@ class Viewer:
 
     # -- posing -----------------------------------------------------------------------------
     def _pose(self, cage_vertices: np.ndarray) -> np.ndarray:
+        """Pose the model; keeps the full-precision result and returns the float32 display copy."""
         weights = self._binding.weights
-        out = _pose_fn()(self._binding, jnp.asarray(cage_vertices, dtype=weights.dtype))
-        out = np.asarray(out, dtype=np.float64)
-        if not np.all(np.isfinite(out)):
+        out, display, finite = _pose_fn()(self._binding, jnp.asarray(cage_vertices, dtype=weights.dtype))
+        if not bool(finite):
             raise ViewerError("posing produced non-finite vertices")
-        return out
+        self._deformed_model = out
+        return np.asarray(display)
 
     @property
     def binding(self) -> Binding:
@@ -194,7 +201,7 @@ class Viewer:
     @property
     def deformed_model(self) -> np.ndarray:
         with self._lock:
-            return self._deformed_model.copy()
+            return np.array(self._deformed_model, dtype=np.float64)
 
     @property
     def rest_cage(self) -> Cage:
@@ -213,7 +220,7 @@ class Viewer:
     def _build_scene(self, show_cage: bool, flat_shading: bool) -> None:
         scene = self.server.scene
         scene.world_axes.visible = False
-        v = self._deformed_model.astype(np.float32)
+        v = self._display
         self._mesh = scene.add_mesh_simple(
             "/model",
             v,
@@ -233,7 +240,7 @@ class Viewer:
             thickness_units="screen",
             visible=show_cage,
         )
-        sv, sf = _icosphere(0.012 * self._diag)
+        sv, sf = _icosphere(0.008 * self._diag)
         n = len(c)
         self._points = scene.add_batched_meshes_simple(
             "/cage/vertices",
@@ -267,10 +274,10 @@ class Viewer:
         """Re-pose the model for the current cage and push model, cage and gizmo to the clients."""
         with self._lock:
             cage_v = self._edits.vertices
-            self._deformed_model = self._pose(cage_v)
+            self._display = self._pose(cage_v)
             c = cage_v.astype(np.float32)
             with self.server.atomic():
-                self._mesh.vertices = self._deformed_model.astype(np.float32)
+                self._mesh.vertices = self._display
                 self._lines.points = c[self._edge_index]
                 self._points.batched_positions = c
                 if self.color_mode != "shaded":
@@ -340,7 +347,7 @@ class Viewer:
                 f"range ±{m:.3g}; min weight {w.min():.3g}"
             )
         if mode == "magnitude":
-            colors, top = _fields.magnitude_colors(self._rest_vertices, self._deformed_model, self._diag)
+            colors, top = _fields.magnitude_colors(self._rest_vertices, self.deformed_model, self._diag)
             return colors, f"Deformation magnitude |V' - V| / cage diagonal: 0 (dark) to {top:.3g} (yellow)"
         report = self._quality()
         colors, m = _fields.clearance_colors(report["clearance"])
@@ -354,7 +361,7 @@ class Viewer:
         key = self._edits.vertices.tobytes()
         if self._quality_cache is None or self._quality_cache[0] != key:
             report = _fields.quality_view(
-                self._edits.vertices, self._cage_tris, self._deformed_model, self._faces
+                self._edits.vertices, self._cage_tris, self.deformed_model, self._faces
             )
             self._quality_cache = (key, report)
         return self._quality_cache[1]
@@ -363,7 +370,9 @@ class Viewer:
         import trimesh
 
         colors, legend = self._colors()
-        mesh = trimesh.Trimesh(self._deformed_model, self._faces, vertex_colors=colors, process=False)
+        mesh = trimesh.Trimesh(self._display, self._faces, vertex_colors=colors, process=False)
+        if not self._mesh.flat_shading:
+            mesh.vertex_normals  # cached normals go into the GLB: smooth shading  # noqa: B018
         self._colored = self.server.scene.add_mesh_trimesh("/model_colored", mesh)
         self._mesh.visible = False
         bad = None
@@ -625,7 +634,13 @@ class Viewer:
             self._gui_color = gui.add_dropdown("Colour", COLOR_MODES, initial_value="shaded")
             self._gui_color.on_update(g(lambda _: self.set_color_mode(self._gui_color.value)))
             flat = gui.add_checkbox("Flat shading", flat_shading)
-            flat.on_update(g(lambda _: setattr(self._mesh, "flat_shading", flat.value)))
+
+            def shading(_):
+                self._mesh.flat_shading = flat.value
+                if self.color_mode != "shaded":
+                    self._recolor()
+
+            flat.on_update(g(shading))
             cage_box = gui.add_checkbox("Show cage", show_cage)
 
             def show(_):
