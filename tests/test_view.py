@@ -308,6 +308,38 @@ def test_browser_influence_map_shows_weights(editor, page, spot):
 
 
 @pytest.mark.slow
+def test_browser_click_and_shift_click_select_cage_vertices(editor, page, spot):
+    _, cage = spot
+    client = next(iter(editor.server.get_clients().values()))
+    v = np.asarray(cage.vertices)
+    near = np.argsort(np.linalg.norm(v - np.asarray(client.camera.position), axis=1))  # unoccluded
+    first, second = (
+        int(near[0]),
+        int(next(i for i in near[1:] if np.linalg.norm(v[i] - v[near[0]]) > 0.1 * cage.diagonal())),
+    )
+    editor.show_cage(True)
+    try:
+        _screenshot(page, editor)
+        uv = _project(editor, v)
+        page.mouse.click(*uv[first])
+        _wait_for(lambda: editor.selection == [first])
+        page.keyboard.down("Shift")
+        page.mouse.click(*uv[second])
+        page.keyboard.up("Shift")
+        _wait_for(lambda: editor.selection == [first, second])
+    finally:
+        editor.select([])
+        editor.show_cage(False)
+
+
+def _wait_for(condition, timeout: float = 15.0) -> None:
+    deadline = time.time() + timeout
+    while not condition():
+        assert time.time() < deadline, "timed out"
+        time.sleep(0.1)
+
+
+@pytest.mark.slow
 def test_browser_undo_button(editor, page, spot):
     _, cage = spot
     editor.transform(np.arange(cage.n_vertices), translation=[0.05 * cage.diagonal(), 0.0, 0.0])

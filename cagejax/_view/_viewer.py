@@ -395,6 +395,12 @@ class Viewer:
             self._bad_faces = None
         self._gui_legend.content = legend
 
+    def show_cage(self, visible: bool = True) -> None:
+        """Show or hide the cage wireframe and its vertex markers."""
+        self._lines.visible = self._points.visible = bool(visible)
+        if self._gui_show_cage.value != bool(visible):
+            self._gui_show_cage.value = bool(visible)
+
     def set_color_mode(self, mode: str) -> None:
         """Colour the model: `"shaded"`, `"influence"` (weight of the last selected cage vertex,
         diverging map), `"magnitude"` (deformation) or `"quality"` (clearance to the cage, bad
@@ -641,12 +647,8 @@ class Viewer:
                     self._recolor()
 
             flat.on_update(g(shading))
-            cage_box = gui.add_checkbox("Show cage", show_cage)
-
-            def show(_):
-                self._lines.visible = self._points.visible = cage_box.value
-
-            cage_box.on_update(g(show))
+            self._gui_show_cage = gui.add_checkbox("Show cage", show_cage)
+            self._gui_show_cage.on_update(g(lambda _: self.show_cage(self._gui_show_cage.value)))
             self._gui_legend = gui.add_markdown("")
         with gui.add_folder("Files", expand_by_default=False):
             model_path = gui.add_text("Model", initial_value="deformed_model.obj")
