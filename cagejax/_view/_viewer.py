@@ -543,9 +543,8 @@ class Viewer:
         start = time.perf_counter()
         try:
             binding = bind(self._rest_vertices, self._cage, method=method, progress=False, **options)
-            _pose_fn()(
-                binding, jnp.asarray(self._edits.rest, dtype=binding.weights.dtype)
-            ).block_until_ready()
+            rest = jnp.asarray(self._edits.rest, dtype=binding.weights.dtype)
+            jax.block_until_ready(_pose_fn()(binding, rest))  # compile now, not on the first edit
         except Exception as err:
             with self._lock:
                 self.last_error = f"{method}: {err}"
