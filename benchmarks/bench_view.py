@@ -22,7 +22,22 @@ Python side made, `recv/s`
 the model updates the page received (websocket messages that carry the model's vertices, as
 Playwright reports them), and `latency ms` the mean time from an edit to its next message.
 
-All timings on a shared machine are noisy; compare within one run.
+All timings on a shared machine are noisy; compare within one run. Measured on the shared
+2-core machine at a load average of about 16 (float64; Spot at 26,334 vertices, 200-vertex cage):
+
+    method  bind s  numpy W@C ms  pose ms  pose / numpy  update ms  update median ms
+    mvc     34.17   116           5.94     0.05122       3.761      6.963
+    green   22.9    105.2         60.29    0.5733        74.91      91.45
+
+    method  sent/s  recv/s  latency ms  messages
+    mvc     14.46   12.84   107.8       73
+    green   6.124   5.743   229         31
+
+The linear pose (one `(n, c) x (c, 3)` product, jitted) meets the 30 ms goal with room to spare;
+GC's normal-control pose (vertex and face terms) is about 10x it. NumPy's float64 product of the
+same arrays was slower than the jitted pose on the loaded machine. In the browser run the
+editor could not keep up the requested 60 edits per second: headless Chromium's software WebGL
+drawing the 52k-triangle model shares the same two cores.
 """
 
 from __future__ import annotations

@@ -79,6 +79,38 @@ def test_vertex_on_mirror_plane_stays_on_it():
     np.testing.assert_allclose(edits.vertices[3], [0.0, 1.5, 0.0])
 
 
+def test_influence_colours_diverge_around_zero():
+    from cagejax._view._fields import influence_colors
+
+    colors, m = influence_colors(np.array([-0.5, 0.0, 1.0, 0.25]))
+    assert m == 1.0
+    blue, white, red, pink = colors.astype(int)
+    assert blue[2] > blue[0] + 60 and red[0] > red[2] + 60  # negative blue, positive red
+    assert white.min() > 230 and pink[0] > pink[2]
+
+
+def test_quality_view_finds_faces_through_the_model():
+    import trimesh
+
+    from cagejax._view._fields import quality_view
+
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    cube = shapes.cube()
+    v = np.asarray(cube.vertices)
+    tris = np.asarray(cube.all_triangles)
+    ok = quality_view(v, tris, ball.vertices, ball.faces)
+    assert len(ok["crossing"]) == 0 and len(ok["self"]) == 0 and ok["n_outside"] == 0
+    # inside the cube [-1, 1]^3 the distance to its surface is 1 - max |x_i|
+    expected = (1.0 - np.abs(ball.vertices).max()) / np.linalg.norm(np.ptp(ball.vertices, axis=0))
+    np.testing.assert_allclose(ok["clearance"].min(), expected, rtol=1e-9)
+    dented = v.copy()
+    dented[7] = [0.1, 0.1, 0.1]  # a corner pushed through the ball
+    bad = quality_view(dented, tris, ball.vertices, ball.faces)
+    touching = np.flatnonzero((tris == 7).any(axis=1))
+    assert len(bad["crossing"]) > 0 and set(bad["crossing"]) <= set(touching)
+    assert bad["n_outside"] > 0 and bad["clearance"].min() < 0
+
+
 def test_view_rejects_bad_input_before_serving(spot):
     mesh, cage = spot
     with pytest.raises(cj.CagejaxError, match="unknown option"):
@@ -326,6 +358,22 @@ def test_browser_influence_map_shows_weights(editor, page, spot):
     assert len(red) > 20 and np.median(red[:, 0] - red[:, 2]) > 60  # red where the weight is large
     editor.set_color_mode("shaded")
     editor.select([])
+
+
+@pytest.mark.slow
+def test_screenshot_renders_the_browser_view_to_png(editor, page, spot, tmp_path):
+    from PIL import Image
+
+    editor.set_color_mode("magnitude")
+    try:
+        _screenshot(page, editor)
+        path = editor.screenshot(tmp_path / "shot.png", height=300, width=400)
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.png"]  # no temporary left
+        image = np.asarray(Image.open(path).convert("RGB")).astype(int)
+        assert image.shape == (300, 400, 3)
+        assert image.std() > 5  # something drawn, not a blank frame
+    finally:
+        editor.set_color_mode("shaded")
 
 
 @pytest.mark.slow
