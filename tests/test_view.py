@@ -401,6 +401,37 @@ def test_browser_click_and_shift_click_select_cage_vertices(editor, page, spot):
         editor.show_cage(False)
 
 
+@pytest.mark.slow
+def test_browser_gizmo_drag_moves_the_selection_live(editor, page, spot):
+    _, cage = spot
+    client = next(iter(editor.server.get_clients().values()))
+    v = np.asarray(cage.vertices)
+    first = int(np.argmin(np.linalg.norm(v - np.asarray(client.camera.position), axis=1)))
+    editor.select([first])
+    try:
+        _screenshot(page, editor)
+        # grab the gizmo's y arrow (the gizmo's size is 0.25 of the cage diagonal) and drag it up
+        grab = _project(editor, (v[first] + [0.0, 0.125 * cage.diagonal(), 0.0])[None])[0]
+        page.mouse.move(*grab)
+        page.mouse.down()
+        for k in range(1, 11):
+            page.mouse.move(grab[0], grab[1] - 4 * k)
+            time.sleep(0.05)
+        page.mouse.up()
+        _wait_for(lambda: editor._drag_base is None and not np.allclose(editor.deformed_cage, v))
+        moved = editor.deformed_cage - v
+        assert moved[first, 1] > 0.02 * cage.diagonal()  # up along the arrow, nothing else
+        np.testing.assert_allclose(np.delete(moved, first, axis=0), 0.0, atol=1e-12)
+        np.testing.assert_allclose(moved[first, [0, 2]], 0.0, atol=1e-6 * cage.diagonal())
+        expected = np.asarray(editor.binding.deform(editor.deformed_cage))
+        np.testing.assert_allclose(editor.deformed_model, expected, atol=1e-12 * cage.diagonal())
+        editor.undo()  # the whole drag is one edit
+        np.testing.assert_allclose(editor.deformed_cage, v)
+    finally:
+        editor.select([])
+        editor.reset()
+
+
 def _wait_for(condition, timeout: float = 15.0) -> None:
     deadline = time.time() + timeout
     while not condition():
