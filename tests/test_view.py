@@ -164,6 +164,33 @@ def test_server_binds_loopback_and_arrays_follow_edits(editor, spot):
     np.testing.assert_allclose(editor.deformed_cage, np.asarray(cage.vertices))
     np.testing.assert_allclose(editor.deformed_model, mesh.vertices, atol=1e-9 * cage.diagonal())
     editor.select([])
+    assert f'<iframe src="{editor.url}"' in editor._repr_html_()  # shown inline in a notebook
+
+
+def test_float32_binding_poses_in_float32(editor, spot):
+    mesh, cage = spot
+    binding = cj.bind(mesh.vertices, cage, method="mvc", dtype="float32")
+    with cj.view(mesh, cage, binding=binding, show_cage=False) as viewer:
+        edited = np.asarray(cage.vertices) * 1.1
+        viewer.set_cage(edited)
+        assert viewer.binding.weights.dtype == jnp.float32
+        np.testing.assert_allclose(
+            viewer.deformed_model, np.asarray(editor.binding.deform(edited)), atol=1e-5 * cage.diagonal()
+        )
+    assert viewer._closed
+
+
+def test_panel_option_text_parses_like_the_command_line():
+    from cagejax._view._viewer import _parse_option_text
+
+    assert _parse_option_text("eps=1e-9, batch_size=None; exterior=true") == {
+        "eps": 1e-9,
+        "batch_size": None,
+        "exterior": True,
+    }
+    assert _parse_option_text("  ") == {}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        _parse_option_text("eps")
 
 
 @pytest.mark.slow
