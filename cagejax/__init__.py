@@ -40,6 +40,7 @@ from ._registry import Option as Option
 from ._registry import get_method as get_method
 from ._registry import methods as methods
 from ._registry import register as register
+from ._view import view as view
 
 try:
     __version__ = version("cagejax")

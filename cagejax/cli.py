@@ -12,7 +12,7 @@ from pathlib import Path
 
 # Modules that add subcommands: each defines `register(subparsers)`, whose parsers set
 # `func=callable(args) -> int`.
-_SUBCOMMAND_MODULES = ["cagejax._cli_core", "cagejax._cli_cage", "cagejax._cli_augment"]
+_SUBCOMMAND_MODULES = ["cagejax._cli_core", "cagejax._cli_cage", "cagejax._cli_augment", "cagejax._cli_view"]
 
 FLOAT32_HELP = "compute in float32 (default float64); accepted before or after the subcommand"
 NO_CACHE_HELP = (
