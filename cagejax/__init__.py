@@ -10,7 +10,10 @@ from . import augment as augment
 from . import cages as cages
 from . import coordinates as coordinates
 from . import fit as fit
+from . import multicage as multicage
 from . import viz as viz
+from ._animate import animate as animate
+from ._animate import save_animation as save_animation
 from ._binding import Binding as Binding
 from ._binding import BindingError as BindingError
 from ._binding import bind as bind

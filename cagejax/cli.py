@@ -8,7 +8,7 @@ import sys
 
 # Modules that add subcommands: each defines `register(subparsers)`, whose parsers set
 # `func=callable(args) -> int`.
-_SUBCOMMAND_MODULES = ["cagejax._cli_core", "cagejax._cli_cage", "cagejax._cli_augment"]
+_SUBCOMMAND_MODULES = ["cagejax._cli_core", "cagejax._cli_cage", "cagejax._cli_augment", "cagejax._cli_animate"]
 
 
 def build_parser() -> argparse.ArgumentParser:
