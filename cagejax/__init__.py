@@ -11,6 +11,7 @@ from . import cages as cages
 from . import coordinates as coordinates
 from . import fit as fit
 from . import multicage as multicage
+from . import skeleton as skeleton
 from . import viz as viz
 from ._animate import animate as animate
 from ._animate import save_animation as save_animation
