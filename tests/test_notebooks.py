@@ -40,7 +40,7 @@ def test_notebook_full(path, monkeypatch):
 def test_notebooks_are_committed_without_outputs():
     import json
 
-    assert len(NOTEBOOKS) == 4
+    assert len(NOTEBOOKS) == 5
     for path in NOTEBOOKS:
         nb = json.loads(path.read_text())
         for cell in nb["cells"]:
