@@ -73,7 +73,7 @@ def _interpolate(key_times, key_vertices, times, interpolation):
     h = (t1 - t0)[:, None, None]
     m0, m1 = tangents[seg] * h, tangents[seg + 1] * h
     u2, u3 = u * u, u * u * u
-    return ((2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * m0 + (-2 * u3 + 3 * u2) * p1 + (u3 - u2) * m1)
+    return (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * m0 + (-2 * u3 + 3 * u2) * p1 + (u3 - u2) * m1
 
 
 def _key_arrays(keyframes: Mapping, n_vertices: int) -> tuple[np.ndarray, list]:
@@ -90,7 +90,9 @@ def _key_arrays(keyframes: Mapping, n_vertices: int) -> tuple[np.ndarray, list]:
         v = v.vertices if isinstance(v, Cage) else v
         arr = jnp.asarray(v)
         if arr.shape != (n_vertices, 3):
-            raise AnimationError(f"keyframe at t={float(t):g}: expected cage vertices ({n_vertices}, 3), got {arr.shape}")
+            raise AnimationError(
+                f"keyframe at t={float(t):g}: expected cage vertices ({n_vertices}, 3), got {arr.shape}"
+            )
         verts.append(arr)
     return key_times, verts
 
@@ -151,7 +153,9 @@ def check_animation_output(path: str | os.PathLike) -> Path:
         if path.exists() and not path.is_dir():
             raise AnimationError(f"{path} exists and is not a folder (an OBJ sequence needs a folder)")
     else:
-        raise AnimationError(f"{path}: animations are written as .glb (glTF 2.0) or as OBJ files into a folder")
+        raise AnimationError(
+            f"{path}: animations are written as .glb (glTF 2.0) or as OBJ files into a folder"
+        )
     parent = path.parent if path.suffix else path
     while not parent.exists():
         parent = parent.parent
@@ -186,7 +190,10 @@ def save_animation(
         raise AnimationError(f"times must be {len(frames)} increasing numbers")
     if path.suffix.lower() == ".glb":
         return [write_atomic(path, glb_bytes(frames, faces, times - times[0], name=prefix))]
-    return [write_atomic(path / f"{prefix}_{k:04d}.obj", _obj_text(f, faces).encode()) for k, f in enumerate(frames)]
+    return [
+        write_atomic(path / f"{prefix}_{k:04d}.obj", _obj_text(f, faces).encode())
+        for k, f in enumerate(frames)
+    ]
 
 
 __all__ = ["AnimationError", "animate", "check_animation_output", "interpolate_keyframes", "save_animation"]

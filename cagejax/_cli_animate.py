@@ -36,22 +36,31 @@ def _cmd_animate(args) -> int:
     if not np.all(np.isfinite(frames)):
         raise FloatingPointError("the animation produced non-finite vertices")
     paths = save_animation(output, frames, mesh.faces, np.arange(len(frames)) / args.fps)
-    print(f"posed {len(frames)} frames in {elapsed:.2f} s; wrote {output}"
-          + (f" ({len(paths)} files)" if len(paths) > 1 else ""), file=sys.stderr)
+    print(
+        f"posed {len(frames)} frames in {elapsed:.2f} s; wrote {output}"
+        + (f" ({len(paths)} files)" if len(paths) > 1 else ""),
+        file=sys.stderr,
+    )
     return 0
 
 
 def register(sub) -> None:
     from ._cli_core import _add_bind_arguments
 
-    p = sub.add_parser("animate", help="animate a model along keyframe cages (.glb or a folder of OBJ frames)")
+    p = sub.add_parser(
+        "animate", help="animate a model along keyframe cages (.glb or a folder of OBJ frames)"
+    )
     p.add_argument("model", help="model mesh (OBJ, OFF, PLY, STL, ...)")
     p.add_argument("cage", help="rest cage")
     p.add_argument("keys", nargs="+", metavar="KEY", help="keyframe cages (same vertex count and order)")
     p.add_argument("--frames", "-n", type=int, default=48, help="frames to write (default 48)")
     p.add_argument("--times", help="comma-separated keyframe times (default 0, 1, 2, ...)")
-    p.add_argument("--interpolation", choices=["linear", "catmull-rom"], default="catmull-rom",
-                   help="interpolation of the cage vertices between keyframes (default catmull-rom)")
+    p.add_argument(
+        "--interpolation",
+        choices=["linear", "catmull-rom"],
+        default="catmull-rom",
+        help="interpolation of the cage vertices between keyframes (default catmull-rom)",
+    )
     p.add_argument("--fps", type=float, default=24.0, help="playback rate of the .glb (default 24)")
     p.add_argument("-o", "--output", required=True, help="output .glb file, or a folder for OBJ frames")
     _add_bind_arguments(p)

@@ -53,21 +53,38 @@ def glb_bytes(frames: np.ndarray, faces: np.ndarray, times: np.ndarray, *, name:
         accessors.append(acc)
         return len(accessors) - 1
 
-    index_acc = add_accessor(add_view(faces.tobytes(), _ELEMENT_ARRAY_BUFFER), faces.size, "SCALAR",
-                             _UNSIGNED_INT, [int(faces.min())], [int(faces.max())])
+    index_acc = add_accessor(
+        add_view(faces.tobytes(), _ELEMENT_ARRAY_BUFFER),
+        faces.size,
+        "SCALAR",
+        _UNSIGNED_INT,
+        [int(faces.min())],
+        [int(faces.max())],
+    )
     meshes, nodes = [], []
     for f in range(n_frames):
         pos = frames[f]
-        acc = add_accessor(add_view(pos.tobytes(), _ARRAY_BUFFER), n_vertices, "VEC3", _FLOAT,
-                           pos.min(axis=0), pos.max(axis=0))
+        acc = add_accessor(
+            add_view(pos.tobytes(), _ARRAY_BUFFER),
+            n_vertices,
+            "VEC3",
+            _FLOAT,
+            pos.min(axis=0),
+            pos.max(axis=0),
+        )
         label = f"{name}_{f:04d}"
-        meshes.append({"name": label, "primitives": [{"attributes": {"POSITION": acc}, "indices": index_acc,
-                                                      "mode": _TRIANGLES}]})
+        meshes.append(
+            {
+                "name": label,
+                "primitives": [{"attributes": {"POSITION": acc}, "indices": index_acc, "mode": _TRIANGLES}],
+            }
+        )
         nodes.append({"name": label, "mesh": f, "scale": [1.0, 1.0, 1.0] if f == 0 else [0.0, 0.0, 0.0]})
     animations = []
     if n_frames > 1:
-        time_acc = add_accessor(add_view(times.tobytes(), None), n_frames, "SCALAR", _FLOAT,
-                                [times.min()], [times.max()])
+        time_acc = add_accessor(
+            add_view(times.tobytes(), None), n_frames, "SCALAR", _FLOAT, [times.min()], [times.max()]
+        )
         samplers, channels = [], []
         for f in range(n_frames):
             scale = np.zeros((n_frames, 3), np.float32)

@@ -37,7 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._binding import Binding, BindingError, bind as bind_cage
+from ._binding import Binding, BindingError
+from ._binding import bind as bind_cage
 from ._cage import Cage, CageError
 from ._errors import CagejaxError, OptionError
 from ._registry import get_method
@@ -85,8 +86,11 @@ def _winding_numbers(vertices, triangles, points) -> np.ndarray:
 
     if len(points) == 0:
         return np.zeros(0)
-    return np.asarray(igl.winding_number(np.asarray(vertices, float), np.asarray(triangles, np.int64),
-                                         np.asarray(points, float)))
+    return np.asarray(
+        igl.winding_number(
+            np.asarray(vertices, float), np.asarray(triangles, np.int64), np.asarray(points, float)
+        )
+    )
 
 
 def _distances(vertices, triangles, points) -> np.ndarray:
@@ -94,8 +98,9 @@ def _distances(vertices, triangles, points) -> np.ndarray:
 
     if len(points) == 0:
         return np.zeros(0)
-    sq, _, _ = igl.point_mesh_squared_distance(np.asarray(points, float), np.asarray(vertices, float),
-                                               np.asarray(triangles, np.int64))
+    sq, _, _ = igl.point_mesh_squared_distance(
+        np.asarray(points, float), np.asarray(vertices, float), np.asarray(triangles, np.int64)
+    )
     return np.sqrt(np.maximum(np.asarray(sq), 0.0))
 
 
@@ -120,9 +125,14 @@ def _segments_cross_triangles(p0, p1, tri, tol):
 _INDEX_PATTERNS = (
     (re.compile(r"edge \((\d+), (\d+)\)"), lambda m, g: f"edge ({g[int(m[1])]}, {g[int(m[2])]})"),
     (re.compile(r"vertex (\d+)"), lambda m, g: f"vertex {g[int(m[1])]}"),
-    (re.compile(r"(face|triangle|quad) (\d+) \[([\d, ]+)\]"),
-     lambda m, g: f"{m[1]} {m[2]} {[int(g[int(i)]) for i in m[3].split(',')]}"),
-    (re.compile(r"vertices \[([\d, ]+)\]"), lambda m, g: f"vertices {[int(g[int(i)]) for i in m[1].split(',')]}"),
+    (
+        re.compile(r"(face|triangle|quad) (\d+) \[([\d, ]+)\]"),
+        lambda m, g: f"{m[1]} {m[2]} {[int(g[int(i)]) for i in m[3].split(',')]}",
+    ),
+    (
+        re.compile(r"vertices \[([\d, ]+)\]"),
+        lambda m, g: f"vertices {[int(g[int(i)]) for i in m[1].split(',')]}",
+    ),
 )
 
 
@@ -158,7 +168,9 @@ class MultiCage:
     enclosing `Cage` over `enclosing_vertex_ids`), `parent_binding` (see `parent`).
     """
 
-    def __init__(self, vertices: Float[ArrayLike, "N 3"], leaves: Sequence, *, _parent: Binding | None = None):
+    def __init__(
+        self, vertices: Float[ArrayLike, "N 3"], leaves: Sequence, *, _parent: Binding | None = None
+    ):
         v = np.asarray(vertices, dtype=float)
         if v.ndim != 2 or v.shape[1] != 3:
             raise MultiCageError(f"shared vertices must have shape (N, 3), got {v.shape}")
@@ -173,7 +185,9 @@ class MultiCage:
         for k, (tris, quads) in enumerate(self.leaves):
             for f in (tris, quads):
                 if f.size and (f.min() < 0 or f.max() >= len(v)):
-                    raise MultiCageError(f"leaf {k}: face index out of range [0, {len(v)}): {f.min()}..{f.max()}")
+                    raise MultiCageError(
+                        f"leaf {k}: face index out of range [0, {len(v)}): {f.min()}..{f.max()}"
+                    )
             gid = np.unique(np.concatenate([tris.reshape(-1), quads.reshape(-1)]))
             if gid.size == 0:
                 raise MultiCageError(f"leaf {k} has no faces")
@@ -237,14 +251,21 @@ class MultiCage:
                 for a, b in ((i, j), (j, i)):
                     own = [f for f in polys[b] if frozenset(f) not in common]
                     others = np.setdiff1d(self.leaf_vertex_ids[b], sv)
-                    probe = np.concatenate([v[others], np.array([v[list(f)].mean(axis=0) for f in own]).reshape(-1, 3)])
+                    probe = np.concatenate(
+                        [v[others], np.array([v[list(f)].mean(axis=0) for f in own]).reshape(-1, 3)]
+                    )
                     w = _winding_numbers(v, tris[a], probe)
                     inside = np.flatnonzero(w > 0.5)
                     if inside.size:
                         p = int(inside[0])
-                        what = (f"vertex {int(others[p])}" if p < len(others)
-                                else f"face {list(own[p - len(others)])}")
-                        raise MultiCageError(f"leaves {a} and {b} overlap: {what} of leaf {b} lies inside leaf {a}")
+                        what = (
+                            f"vertex {int(others[p])}"
+                            if p < len(others)
+                            else f"face {list(own[p - len(others)])}"
+                        )
+                        raise MultiCageError(
+                            f"leaves {a} and {b} overlap: {what} of leaf {b} lies inside leaf {a}"
+                        )
                     # edges of b that share no vertex with a face of a must not cross it
                     edges = {tuple(sorted((f[m], f[(m + 1) % len(f)]))) for f in own for m in range(len(f))}
                     edges = np.array(sorted(edges), np.int64).reshape(-1, 2)
@@ -316,7 +337,7 @@ def _same_cycle(f, g) -> bool:
 # binding
 
 
-def blend_profile(t: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
+def blend_profile(t: Float[ArrayLike, ...]) -> Float[Array, ...]:
     """`beta(t) = 6t^5 - 15t^4 + 10t^3` on `[0, 1]`, clamped: C2, flat at both ends."""
     t = jnp.clip(jnp.asarray(t), 0.0, 1.0)
     return t * t * t * (t * (6.0 * t - 15.0) + 10.0)
@@ -349,7 +370,9 @@ class MultiBinding(eqx.Module):
     enclosing_vertex_ids: Int[Array, " e"]
     parent_binding: Binding | None
     rest_vertices: Float[Array, "N 3"]
-    leaf_faces: tuple[tuple[tuple[tuple[int, ...], ...], tuple[tuple[int, ...], ...]], ...] = eqx.field(static=True)
+    leaf_faces: tuple[tuple[tuple[tuple[int, ...], ...], tuple[tuple[int, ...], ...]], ...] = eqx.field(
+        static=True
+    )
     methods: tuple[str, ...] = eqx.field(static=True)
     blend_method: str = eqx.field(static=True)
     blend_width: float = eqx.field(static=True)
@@ -386,16 +409,22 @@ class MultiBinding(eqx.Module):
             fn = jax.vmap(fn)
         return fn(vertices)
 
-    def leaf_vertices(self, coarse_vertices: Float[ArrayLike, "*batch c 3"],
-                      offsets: Float[ArrayLike, "*batch N 3"] | None = None) -> Float[Array, "*batch N 3"]:
+    def leaf_vertices(
+        self,
+        coarse_vertices: Float[ArrayLike, "*batch c 3"],
+        offsets: Float[ArrayLike, "*batch N 3"] | None = None,
+    ) -> Float[Array, "*batch N 3"]:
         """Shared vertices posed by the parent cage, plus optional local `offsets` (refinement)."""
         if self.parent_binding is None:
             raise BindingError("this multicage has no parent cage (use MultiCage.parent(cage) before bind)")
         moved = self.parent_binding.deform(coarse_vertices)
         return moved if offsets is None else moved + jnp.asarray(offsets)
 
-    def deform_parent(self, coarse_vertices: Float[ArrayLike, "*batch c 3"],
-                      offsets: Float[ArrayLike, "*batch N 3"] | None = None) -> Float[Array, "*batch n 3"]:
+    def deform_parent(
+        self,
+        coarse_vertices: Float[ArrayLike, "*batch c 3"],
+        offsets: Float[ArrayLike, "*batch N 3"] | None = None,
+    ) -> Float[Array, "*batch n 3"]:
         """Posed points for a deformed parent cage (the hierarchy), refined by leaf `offsets`."""
         return self.deform(self.leaf_vertices(coarse_vertices, offsets))
 
@@ -457,11 +486,17 @@ def _binding_arrays(name: str, b: Binding) -> dict[str, np.ndarray]:
 
 def _load_sub(data, name: str, meta: dict[str, Any]) -> Binding:
     get_method(meta["method"])
-    cage = Cage(data[f"{name}__cage_vertices"], data[f"{name}__cage_triangles"], data[f"{name}__cage_quads"],
-                validate=False)
+    cage = Cage(
+        data[f"{name}__cage_vertices"],
+        data[f"{name}__cage_triangles"],
+        data[f"{name}__cage_quads"],
+        validate=False,
+    )
     return Binding(
         method=meta["method"],
-        options=tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in meta["options"].items())),
+        options=tuple(
+            sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in meta["options"].items())
+        ),
         cage=cage,
         points=jnp.asarray(data[f"{name}__points"]),
         weights=jnp.asarray(data[f"{name}__weights"]),
@@ -495,9 +530,13 @@ def load(path: str | os.PathLike) -> MultiBinding:
     if meta.get("format") != MULTIBINDING_FORMAT:
         raise BindingError(f"{path}: not a cagejax multibinding file")
     if meta.get("version", 0) > MULTIBINDING_FORMAT_VERSION:
-        raise BindingError(f"{path}: multibinding format version {meta['version']} is newer than this cagejax")
+        raise BindingError(
+            f"{path}: multibinding format version {meta['version']} is newer than this cagejax"
+        )
     n = meta["n_leaves"]
-    subs = {name: (_load_sub(data, name, m) if m is not None else None) for name, m in meta["bindings"].items()}
+    subs = {
+        name: (_load_sub(data, name, m) if m is not None else None) for name, m in meta["bindings"].items()
+    }
     return MultiBinding(
         leaf_bindings=tuple(subs[f"leaf{k}"] for k in range(n)),
         leaf_point_ids=tuple(jnp.asarray(data[f"leaf{k}__point_ids"]) for k in range(n)),
@@ -508,8 +547,9 @@ def load(path: str | os.PathLike) -> MultiBinding:
         enclosing_vertex_ids=jnp.asarray(data["enclosing_vertex_ids"]),
         parent_binding=subs["parent"],
         rest_vertices=jnp.asarray(data["rest_vertices"]),
-        leaf_faces=tuple((_face_tuple(data[f"leaf{k}__triangles"]), _face_tuple(data[f"leaf{k}__quads"]))
-                         for k in range(n)),
+        leaf_faces=tuple(
+            (_face_tuple(data[f"leaf{k}__triangles"]), _face_tuple(data[f"leaf{k}__quads"])) for k in range(n)
+        ),
         methods=tuple(meta["methods"]),
         blend_method=meta["blend_method"],
         blend_width=float(meta["blend_width"]),
@@ -548,8 +588,14 @@ def _bind_bucketed(points: np.ndarray, cage: Cage, method: str, dtype, options) 
     size = max(64, 1 << int(np.ceil(np.log2(m))))
     padded = np.concatenate([points, np.repeat(points[:1], size - m, axis=0)])
     b = bind_cage(padded, cage, method, dtype=dtype, **options)
-    return Binding(method=b.method, options=b.options, cage=b.cage, points=b.points[:m], weights=b.weights[:m],
-                   extra={k: v[:m] for k, v in b.extra.items()})
+    return Binding(
+        method=b.method,
+        options=b.options,
+        cage=b.cage,
+        points=b.points[:m],
+        weights=b.weights[:m],
+        extra={k: v[:m] for k, v in b.extra.items()},
+    )
 
 
 def bind(
@@ -602,7 +648,9 @@ def bind(
     get_method(blend_method)
 
     # which leaf holds each point: the largest winding number
-    wind = np.stack([_winding_numbers(mc.vertices, mc.leaf_triangles(k), p) for k in range(mc.n_leaves)], axis=1)
+    wind = np.stack(
+        [_winding_numbers(mc.vertices, mc.leaf_triangles(k), p) for k in range(mc.n_leaves)], axis=1
+    )
     leaf_of = np.argmax(wind, axis=1)
     lost = np.flatnonzero(wind[np.arange(len(p)), leaf_of] <= 0.5)
     if lost.size:
@@ -611,7 +659,9 @@ def bind(
                 f"{lost.size} points lie in no leaf of the multicage (points {lost[:10].tolist()}); "
                 "pass outside='nearest' to bind them to the nearest leaf's exterior extension"
             )
-        dist = np.stack([_distances(mc.vertices, mc.leaf_triangles(k), p[lost]) for k in range(mc.n_leaves)], 1)
+        dist = np.stack(
+            [_distances(mc.vertices, mc.leaf_triangles(k), p[lost]) for k in range(mc.n_leaves)], 1
+        )
         leaf_of[lost] = np.argmin(dist, axis=1)
         for k in np.unique(leaf_of[lost]):
             if not get_method(specs[k][0]).properties.exterior:
@@ -638,12 +688,19 @@ def bind(
         if sel.size == 0:
             leaf_bindings.append(None)
             continue
-        if lost.size and outside == "nearest" and np.isin(sel, lost).any() and "exterior" in get_method(name).options:
+        if (
+            lost.size
+            and outside == "nearest"
+            and np.isin(sel, lost).any()
+            and "exterior" in get_method(name).options
+        ):
             opts = {"exterior": True, **opts}
         leaf_bindings.append(_bind_bucketed(p[sel], mc.leaf_cages[k], name, dtype, opts))
     blend_binding = None
     if blended.size:
-        blend_opts = {"exterior": True} if lost.size and "exterior" in get_method(blend_method).options else {}
+        blend_opts = (
+            {"exterior": True} if lost.size and "exterior" in get_method(blend_method).options else {}
+        )
         blend_binding = _bind_bucketed(p[blended], mc.enclosing, blend_method, dtype, blend_opts)
     return MultiBinding(
         leaf_bindings=tuple(leaf_bindings),

@@ -26,7 +26,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
@@ -46,7 +45,9 @@ class SkeletonError(CagejaxError):
 def _segment_distances(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """`(n, B)` distances from points to the segments `a_k b_k`."""
     ab = b - a
-    t = np.einsum("nbk,bk->nb", points[:, None, :] - a[None], ab) / np.maximum(np.sum(ab * ab, axis=1), 1e-300)
+    t = np.einsum("nbk,bk->nb", points[:, None, :] - a[None], ab) / np.maximum(
+        np.sum(ab * ab, axis=1), 1e-300
+    )
     t = np.clip(t, 0.0, 1.0)
     closest = a[None] + t[..., None] * ab[None]
     return np.linalg.norm(points[:, None, :] - closest, axis=2)
@@ -183,8 +184,14 @@ class SkeletonRig(eqx.Module):
         cage = jsl.cho_solve((self.cholesky.astype(dtype), True), rhs)
         if self.nonlinear:
             solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
-            sol = optx.least_squares(_residuals, solver, cage.reshape(-1), args=(self, targets, joint_targets, prior),
-                                     max_steps=self.max_steps, throw=False)
+            sol = optx.least_squares(
+                _residuals,
+                solver,
+                cage.reshape(-1),
+                args=(self, targets, joint_targets, prior),
+                max_steps=self.max_steps,
+                throw=False,
+            )
             cage = sol.value.reshape(cage.shape)
         return cage, self.binding.deform(cage)
 
@@ -221,7 +228,9 @@ def _bone_hierarchy(bones: np.ndarray, n_joints: int) -> tuple[int, ...]:
     ending = {}
     for b, (_, c) in enumerate(bones.tolist()):
         if c in ending:
-            raise SkeletonError(f"joint {c} is the child joint of bones {ending[c]} and {b} (a skeleton is a forest)")
+            raise SkeletonError(
+                f"joint {c} is the child joint of bones {ending[c]} and {b} (a skeleton is a forest)"
+            )
         ending[c] = b
     parent = tuple(ending.get(p, -1) for p, _ in bones.tolist())
     for b in range(len(parent)):  # cycles
@@ -309,7 +318,9 @@ def bind_skeleton(
     dtype = binding.weights.dtype
     zeros = jnp.zeros((c, 3), dtype)
     offset = binding.deform(zeros) if not method.properties.normal_control else jnp.zeros((n, 3), dtype)
-    joint_offset = joint_binding.deform(zeros) if not method.properties.normal_control else jnp.zeros((len(j), 3), dtype)
+    joint_offset = (
+        joint_binding.deform(zeros) if not method.properties.normal_control else jnp.zeros((len(j), 3), dtype)
+    )
     W = np.asarray(binding.weights, float)[:, :c]
     Wj = np.asarray(joint_binding.weights, float)[:, :c]
     mu = joint_weight * n / len(j)

@@ -19,7 +19,12 @@ def scene():
     points, faces = np.asarray(sphere.vertices), np.asarray(sphere.triangles)
     v = np.asarray(cage.vertices)
     rng = np.random.default_rng(0)
-    keys = {0.0: v, 0.5: v * [1.3, 0.8, 1.0] + 0.1, 1.5: v + 0.2 * rng.normal(size=v.shape), 2.0: v[:, [1, 0, 2]] * [1, 1, -1]}
+    keys = {
+        0.0: v,
+        0.5: v * [1.3, 0.8, 1.0] + 0.1,
+        1.5: v + 0.2 * rng.normal(size=v.shape),
+        2.0: v[:, [1, 0, 2]] * [1, 1, -1],
+    }
     return cage, points, faces, keys
 
 
@@ -67,11 +72,17 @@ def test_animate_gradient(scene, bindings):
     key_list = [keys[t] for t in sorted(keys)]
 
     def loss(stacked):
-        frames = cj.animate(b, dict(zip(sorted(keys), stacked, strict=True)), np.array([0.3, 1.1, 1.8]),
-                            interpolation="catmull-rom")
+        frames = cj.animate(
+            b,
+            dict(zip(sorted(keys), stacked, strict=True)),
+            np.array([0.3, 1.1, 1.8]),
+            interpolation="catmull-rom",
+        )
         return jnp.sum(jnp.sin(frames))
 
-    check_grads(jax.jit(loss), (jnp.asarray(np.stack(key_list)),), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
+    check_grads(
+        jax.jit(loss), (jnp.asarray(np.stack(key_list)),), order=1, modes=("rev",), atol=1e-6, rtol=1e-6
+    )
 
 
 def test_glb_reloads_with_trimesh(scene, bindings, tmp_path):
@@ -129,8 +140,15 @@ def test_cli_animate(scene, tmp_path, capsys):
         key_paths.append(str(tmp_path / f"key{k}.obj"))
         cj.save_cage(key_paths[-1], cage.with_vertices(keys[t]))
     out = tmp_path / "out.glb"
-    base = ["animate", str(tmp_path / "ball.obj"), str(tmp_path / "cage.obj"), *key_paths, "--frames", "5",
-            "--no-progress"]
+    base = [
+        "animate",
+        str(tmp_path / "ball.obj"),
+        str(tmp_path / "cage.obj"),
+        *key_paths,
+        "--frames",
+        "5",
+        "--no-progress",
+    ]
     times = ["--times", ",".join(str(t) for t in sorted(keys))]
     assert main([*base, *times, "-o", str(out)]) == 0
     loaded = trimesh.load(out, process=False)

@@ -50,7 +50,10 @@ def test_split_l_prism_structure(split_l):
     for k in range(2):
         shared = split_l.vertices[split_l.shared_faces[k]]
         np.testing.assert_allclose(shared[..., 0], 1.0)  # the shared faces lie on x = 1
-    area = sum(0.5 * np.linalg.norm(np.cross(t[1] - t[0], t[2] - t[0])) for t in split_l.vertices[split_l.shared_faces[0]])
+    area = sum(
+        0.5 * np.linalg.norm(np.cross(t[1] - t[0], t[2] - t[0]))
+        for t in split_l.vertices[split_l.shared_faces[0]]
+    )
     np.testing.assert_allclose(area, 1.0)  # the unit square x = 1, 0 <= y, z <= 1
     np.testing.assert_allclose(split_l.enclosing.volume(), 3.0)
     np.testing.assert_allclose([c.volume() for c in split_l.leaf_cages], [2.0, 1.0])
@@ -63,7 +66,9 @@ def test_affine_reproduction(split_l, points_l, bound_mixed):
     assert 0 < len(mb.blend_point_ids) < len(p)
     a = np.eye(3) + 0.3 * rng.normal(size=(3, 3))
     t = rng.normal(size=3)
-    np.testing.assert_allclose(mb.deform(split_l.vertices @ a.T + t), p @ a.T + t, atol=1e-10 * split_l.diagonal)
+    np.testing.assert_allclose(
+        mb.deform(split_l.vertices @ a.T + t), p @ a.T + t, atol=1e-10 * split_l.diagonal
+    )
     # with Green coordinates in one leaf: similarities (what GC reproduces) are reproduced
     q, _ = np.linalg.qr(a)
     s = 1.3 * q * np.sign(np.linalg.det(q))
@@ -73,7 +78,9 @@ def test_affine_reproduction(split_l, points_l, bound_mixed):
 
 def test_c1_across_shared_face_l_prism(split_l):
     eps = 1e-4
-    lines = [_line_across([1.0, y, z], [1.0, 0.0, 0.0], eps) for y, z in ((0.43, 0.57), (0.2, 0.8), (0.7, 0.3))]
+    lines = [
+        _line_across([1.0, y, z], [1.0, 0.0, 0.0], eps) for y, z in ((0.43, 0.57), (0.2, 0.8), (0.7, 0.3))
+    ]
     p = np.concatenate(lines)
     deformed = _smooth_deformation(split_l.vertices)
     for methods in ("mvc", ["mvc", "green"]):

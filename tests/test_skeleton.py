@@ -16,8 +16,8 @@ from cagejax import skeleton as sk
 def bar():
     """A 4 x 1 x 1 bar cage subdivided along x, points inside, and a 3-bone chain along its axis."""
     cage = shapes.box((0.0, 0.0, 0.0), (4.0, 1.0, 1.0), divisions=(4, 1, 1))
-    g = np.stack(np.meshgrid(np.linspace(0.1, 3.9, 12), np.linspace(0.15, 0.85, 3), np.linspace(0.15, 0.85, 3),
-                             indexing="ij"), -1).reshape(-1, 3)  # fmt: skip
+    axes = (np.linspace(0.1, 3.9, 12), np.linspace(0.15, 0.85, 3), np.linspace(0.15, 0.85, 3))
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     joints = np.array([[0.3, 0.5, 0.5], [1.5, 0.5, 0.5], [2.5, 0.5, 0.5], [3.7, 0.5, 0.5]])
     return cage, g, joints, [(0, 1), (1, 2), (2, 3)]
 
@@ -97,8 +97,14 @@ def test_pose_gradient_matches_finite_differences(bar, rig_mvc):
         _, p = rig_mvc.pose(rotations=sk.rotation_matrix(axis_angles))
         return jnp.sum((p - target) ** 2)
 
-    check_grads(jax.jit(loss), (jnp.array([[0.1, -0.2, 0.3], [0.0, 0.2, -0.1], [0.3, 0.0, 0.0]]),), order=1,
-                modes=("rev",), atol=1e-6, rtol=1e-6)
+    check_grads(
+        jax.jit(loss),
+        (jnp.array([[0.1, -0.2, 0.3], [0.0, 0.2, -0.1], [0.3, 0.0, 0.0]]),),
+        order=1,
+        modes=("rev",),
+        atol=1e-6,
+        rtol=1e-6,
+    )
     g = jax.grad(loss)(jnp.zeros((3, 3)))  # at the rest pose (Rodrigues at angle 0)
     assert bool(jnp.all(jnp.isfinite(g)))
 
