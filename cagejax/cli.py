@@ -12,7 +12,8 @@ from pathlib import Path
 
 # Modules that add subcommands: each defines `register(subparsers)`, whose parsers set
 # `func=callable(args) -> int`.
-_SUBCOMMAND_MODULES = ["cagejax._cli_core", "cagejax._cli_cage", "cagejax._cli_augment", "cagejax._cli_view"]
+_SUBCOMMAND_MODULES = ["cagejax._cli_core", "cagejax._cli_cage", "cagejax._cli_augment", "cagejax._cli_view",
+                       "cagejax._cli_animate"]
 
 FLOAT32_HELP = "compute in float32 (default float64); accepted before or after the subcommand"
 NO_CACHE_HELP = (
