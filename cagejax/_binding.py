@@ -16,7 +16,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._cage import Cage, CageError
-from ._errors import CagejaxError
+from . import _sharding
+from ._errors import CagejaxError, OptionError
 from ._progress import progress_bar
 from ._registry import Method, get_method
 
@@ -51,9 +52,9 @@ class Binding(eqx.Module):
     method: str = eqx.field(static=True)
     options: tuple[tuple[str, Any], ...] = eqx.field(static=True)
     cage: Cage
-    points: Float[Array, "n 3"]
-    weights: Float[Array, "n c"]
-    extra: dict[str, Array]
+    points: Float[Array | np.ndarray, "n 3"]  # NumPy memory maps for `load_binding(mmap=True)`
+    weights: Float[Array | np.ndarray, "n c"]
+    extra: dict[str, Array | np.ndarray]
 
     @property
     def n_points(self) -> int:
@@ -63,14 +64,32 @@ class Binding(eqx.Module):
     def options_dict(self) -> dict[str, Any]:
         return dict(self.options)
 
-    def deform(self, deformed_vertices: Float[ArrayLike, "*batch c 3"]) -> Float[Array, "*batch n 3"]:
-        """Deformed points for deformed cage vertices `(c, 3)`, or a batch `(..., c, 3)`."""
+    def deform(
+        self,
+        deformed_vertices: Float[ArrayLike, "*batch c 3"],
+        *,
+        chunk_size: int | None = None,
+        progress: bool | None = None,
+    ) -> Float[Array | np.ndarray, "*batch n 3"]:
+        """Deformed points for deformed cage vertices `(c, 3)`, or a batch `(..., c, 3)`.
+
+        A binding split over devices (`bind(..., devices=...)`) returns points split the same
+        way. `chunk_size`: pose that many points at a time into a NumPy array (for a binding
+        mapped from a folder, `load_binding(..., mmap=True)`), with a progress bar (`progress`).
+        """
         deformed = jnp.asarray(deformed_vertices)
         c = self.cage.n_vertices
         if deformed.ndim < 2 or deformed.shape[-2:] != (c, 3):
             raise BindingError(f"deformed cage vertices must have shape (..., {c}, 3), got {deformed.shape}")
         if not jnp.issubdtype(deformed.dtype, jnp.floating):
             deformed = deformed.astype(self.weights.dtype)
+        if chunk_size is not None:
+            from ._binding_folder import deform_in_chunks
+
+            return deform_in_chunks(self, deformed, chunk_size=chunk_size, progress=progress)
+        mesh = _sharding.mesh_of(self.weights)
+        if mesh is not None:
+            return _sharding.deform(self, deformed, mesh)
         pose = get_method(self.method).pose
         if pose is None:
             return linear_pose(self, deformed)  # handles batch dimensions itself
@@ -87,8 +106,14 @@ class Binding(eqx.Module):
                 f"({cage.n_vertices} vs {self.cage.n_vertices} vertices, fingerprint differs)"
             )
 
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the binding to an `.npz` file with its method, options and rest cage."""
+    def save(self, path: str | os.PathLike, *, folder: bool = False) -> None:
+        """Write the binding to an `.npz` file with its method, options and rest cage; with
+        `folder=True`, to a binding folder (one `.npy` per array, see `load_binding`)."""
+        if folder:
+            from ._binding_folder import save_folder
+
+            save_folder(self, path)
+            return
         meta = {
             "format": BINDING_FORMAT,
             "version": BINDING_FORMAT_VERSION,
@@ -115,9 +140,19 @@ class Binding(eqx.Module):
             np.savez_compressed(f, **arrays)
 
 
-def load_binding(path: str | os.PathLike, cage: Cage | None = None) -> Binding:
-    """Read a binding written by `Binding.save`. With `cage`, check it is the rest cage."""
+def load_binding(path: str | os.PathLike, cage: Cage | None = None, *, mmap: bool = False) -> Binding:
+    """Read a binding written by `Binding.save`. With `cage`, check it is the rest cage.
+
+    A binding folder (`bind(..., out=...)`, `Binding.save(..., folder=True)`) with `mmap=True`
+    keeps its per-point arrays as read-only NumPy memory maps; pose it with
+    `binding.deform(..., chunk_size=...)`."""
     path = Path(path)
+    if path.is_dir():
+        from ._binding_folder import load_folder
+
+        return load_folder(path, cage=cage, mmap=mmap)
+    if mmap:
+        raise OptionError(f"{path}: mmap=True needs a binding folder, not an .npz file")
     if not path.exists():
         raise FileNotFoundError(f"no such binding file: {path}")
     try:
@@ -235,6 +270,8 @@ def bind(
     dtype=None,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     progress: bool | None = None,
+    devices=None,
+    out: str | os.PathLike | None = None,
     **options,
 ) -> Binding:
     """Compute the coordinates of `points` with respect to the rest `cage` (the *bind* step).
@@ -250,6 +287,11 @@ def bind(
       progress bar, memory bounded by the chunk).
     - `progress`: show a progress bar (`None`: on a terminal, when the work is long): over the
       chunks of a pointwise method, or the solver's own (e.g. LBC iterations, BBW handles).
+    - `devices`: `None` (the default device), `"all"`, a list of devices or a
+      `jax.sharding.Mesh` (axes `"points"`, optionally `"poses"`): split the points, the weights
+      and later the posed points over them (see `cagejax._sharding`).
+    - `out`: a folder: write the binding there chunk by chunk (weights memory-mapped, for models
+      whose weights do not fit in memory) and return it mapped (see `load_binding(mmap=True)`).
     - `**options`: method options (see `cagejax.methods()[method].options`).
 
     **Returns:** a `Binding`; `binding.deform(deformed_cage_vertices)` poses the points.
@@ -265,6 +307,18 @@ def bind(
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be positive, got {chunk_size}")
     cage = _as_cage(cage)
+    if out is not None:
+        from ._binding_folder import bind_to_folder
+
+        if devices is not None:
+            raise OptionError("bind: give either devices= or out=, not both")
+        return bind_to_folder(m, points, cage, {**m.options, **options}, out, dtype=dtype,
+                              chunk_size=chunk_size, progress=progress)  # fmt: skip
+    if devices is not None:
+        from ._sharding import bind_sharded
+
+        return bind_sharded(m, points, cage, {**m.options, **options}, dtype=dtype, chunk_size=chunk_size,
+                            progress=progress, devices=devices)  # fmt: skip
     checked = _check_points(points)
     options = {**m.options, **options}
     traced = isinstance(checked, jax.core.Tracer) or any(
@@ -278,7 +332,9 @@ def bind(
     else:
         if not jnp.issubdtype(checked.dtype, jnp.floating):
             checked = checked.astype(np.asarray(cage.vertices).dtype)
-        out = _bind_pointwise(m, checked, cage, options, chunk_size, progress)
+        from ._sharding import bind_pointwise, default_mesh  # on the device, no host copies
+
+        out, _ = bind_pointwise(m, checked, cage, options, chunk_size, progress, default_mesh(), dtype=dtype)
     if "weights" not in out:
         raise RuntimeError(f"method {method!r} returned no 'weights'")
     if dtype is not None:
