@@ -199,3 +199,15 @@ def test_mesh_without_points_axis(cube):
 def test_traced_points_with_devices_is_an_error(cube):
     with pytest.raises(cj.OptionError, match="concrete"):
         jax.jit(lambda p: cj.bind(p, cube, "mvc", devices="all").weights)(np.zeros((4, 3)))
+
+
+@pytest.mark.slow
+def test_two_process_distributed_bind_equals_one_process():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "distributed_bind.py"), "--points", "256",
+                           "--chunk-size", "32", "--timeout", "500"], env=env, capture_output=True, text=True,
+                          timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-4000:] + proc.stdout[-2000:]
+    assert "equal to the one-process binding" in proc.stdout
+    assert "process 0 of 2: 2 of 4 devices, rows [[0, 64], [64, 128]]" in proc.stdout
+    assert "process 1 of 2: 2 of 4 devices, rows [[128, 192], [192, 256]]" in proc.stdout
