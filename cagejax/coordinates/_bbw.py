@@ -6,6 +6,9 @@ handles (Kronecker), and `0 <= w <= 1` (FORMULAS.md §9). Solved exactly by a pr
 active-set method (`cagejax._qp`), rows normalized afterwards. BBW is not linearly precise, so
 it poses through the LBS form (Eq. 3 of Ströter et al. 2024) with translation-only handles:
 `x' = sum_j w_j (x + c'_j - c_j)`, which reproduces the rest pose exactly.
+
+Host-side: meshing, point location and the active-set QP run in NumPy/SciPy; only the weights
+move to the device (`bind(..., devices=...)` places them split over the devices).
 """
 
 from __future__ import annotations

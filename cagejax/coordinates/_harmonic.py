@@ -5,6 +5,9 @@ libigl's `harmonic` (and CageModeler), the Laplacian is the linear-FEM cotangent
 tet mesh of the cage interior (`cagejax.embedding`), with Dirichlet rows from
 `boundary_conditions`; model points take the barycentric interpolation of the mesh-vertex values
 in the tet containing them (FORMULAS.md §8).
+
+Host-side: meshing, point location and the sparse solve run in NumPy/SciPy; only the weights
+move to the device (`bind(..., devices=...)` places them split over the devices).
 """
 
 from __future__ import annotations

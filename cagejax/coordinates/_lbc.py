@@ -12,6 +12,10 @@ heat-method geodesic distances (Crane et al. 2013) from each control point, aver
 cell, divided by their maximum and mapped by a scheme (constant 1, linear g, square g^2,
 sqrt sqrt(g)), as in the published code. Solved by ADMM (`cagejax._admm`) after the
 normalization of the published code (centroid at the origin, radius 250).
+
+Host-side: meshing, geodesics, point location and (with `linear_solver="sparse"`) the sparse
+factorization run in NumPy/SciPy, called back from the ADMM loop; only the weights move to the
+device (`bind(..., devices=...)` places them split over the devices).
 """
 
 from __future__ import annotations
