@@ -124,37 +124,58 @@ def _trim_fn(mesh: Mesh, n_local: int):
     )
 
 
-def _step_fn(compute, mesh: Mesh, chunk: int):
-    """One step of the bind loop: every device binds `chunk` points of its shard, starting at
-    `step * chunk`, and writes them into its part of the (donated) output buffers."""
+def _chunk_fn(compute, mesh: Mesh):
+    """Every device binds one chunk (its rows of the input): the costly compilation, which
+    depends only on the chunk size, not on the number of points."""
     spec = P(POINTS)
-
-    def body(points, buffers, cage, step):
-        start = step * chunk
-        pts = jax.lax.dynamic_slice_in_dim(points, start, chunk, axis=0)
-        out = compute(pts, cage)
-        return {
-            k: jax.lax.dynamic_update_slice_in_dim(b, out[k].astype(b.dtype), start, axis=0)
-            for k, b in buffers.items()
-        }
-
-    mapped = jax.shard_map(body, mesh=mesh, in_specs=(spec, spec, P(), P()), out_specs=spec, check_vma=False)
-    return jax.jit(mapped, donate_argnums=1)
+    return jax.jit(jax.shard_map(compute, mesh=mesh, in_specs=(spec, P()), out_specs=spec, check_vma=False))
 
 
 @functools.lru_cache(maxsize=32)
-def _cached_step_fn(name: str, option_items: tuple, mesh: Mesh, chunk: int):
+def _cached_chunk_fn(name: str, option_items: tuple, mesh: Mesh):
     from ._registry import get_method
 
-    return _step_fn(functools.partial(get_method(name).compute, **dict(option_items)), mesh, chunk)
+    return _chunk_fn(functools.partial(get_method(name).compute, **dict(option_items)), mesh)
+
+
+@functools.lru_cache(maxsize=32)
+def _slice_fn(mesh: Mesh, chunk: int):
+    """Rows `step * chunk ...` of every device's shard (on the device)."""
+    spec = P(POINTS)
+
+    def take(points, step):
+        return jax.lax.dynamic_slice_in_dim(points, step * chunk, chunk, axis=0)
+
+    return jax.jit(jax.shard_map(take, mesh=mesh, in_specs=(spec, P()), out_specs=spec, check_vma=False))
+
+
+@functools.lru_cache(maxsize=32)
+def _zeros_fn(mesh: Mesh, shapes: tuple):
+    shardings = {k: point_sharding(mesh, len(shape)) for k, shape, _ in shapes}
+    return jax.jit(lambda: {k: jnp.zeros(shape, dt) for k, shape, dt in shapes}, out_shardings=shardings)
+
+
+@functools.lru_cache(maxsize=32)
+def _write_fn(mesh: Mesh, chunk: int):
+    """Write every device's chunk into its shard of the (donated) output buffers, in place."""
+    spec = P(POINTS)
+
+    def put(buffers, out, step):
+        return {
+            k: jax.lax.dynamic_update_slice_in_dim(b, out[k].astype(b.dtype), step * chunk, axis=0)
+            for k, b in buffers.items()
+        }
+
+    mapped = jax.shard_map(put, mesh=mesh, in_specs=(spec, spec, P()), out_specs=spec, check_vma=False)
+    return jax.jit(mapped, donate_argnums=0)
 
 
 def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progress, mesh: Mesh, dtype=None):
     """Bind a pointwise method with the points split over `mesh`: returns the method's output
     arrays (weights and extras) as global arrays split by rows, and the placed points.
 
-    Each device binds its shard in chunks of `chunk_size` points (one compilation for all
-    chunks and devices); with `n / devices` a multiple of `chunk_size` the chunks are those of
+    Each device binds its shard in chunks of `chunk_size` points (one compilation of the method
+    for all chunks, devices and point counts); with `n / devices` a multiple of `chunk_size` the chunks are those of
     the single-device `bind`, so the results agree bit for bit.
     """
     from ._binding import _hashable
@@ -166,31 +187,46 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
     chunk = min(chunk_size, n_local)
     steps = -(-n_local // chunk)
     padded = steps * chunk
-    local = _pad_fn(mesh, n_local, padded)(placed) if padded != n_local else placed
 
     key = _hashable(options)
     if key is not None:
-        step_fn = _cached_step_fn(method.name, key, mesh, chunk)
+        chunk_fn = _cached_chunk_fn(method.name, key, mesh)
     else:
-        step_fn = _step_fn(functools.partial(method.compute, **options), mesh, chunk)
-    structs = jax.eval_shape(
-        functools.partial(method.compute, **options), jax.ShapeDtypeStruct((chunk, 3), local.dtype), cage
-    )
-
-    def storage(s):
-        if dtype is not None and jnp.issubdtype(s.dtype, jnp.floating):
-            return jnp.dtype(dtype)
-        return s.dtype
-
-    shapes = {k: ((d * padded, *s.shape[1:]), storage(s)) for k, s in dict(structs).items()}
-    shardings = {k: point_sharding(mesh, len(shape)) for k, (shape, _) in shapes.items()}
-    buffers = jax.jit(
-        lambda: {k: jnp.zeros(shape, dt) for k, (shape, dt) in shapes.items()}, out_shardings=shardings
-    )()
+        chunk_fn = _chunk_fn(functools.partial(method.compute, **options), mesh)
     cage_r = jax.device_put(cage, replicated(mesh))
-    bar = progress_bar(n, progress, f"bind {method.name} on {d} devices", unit="pt")
+
+    def storage(x):
+        if dtype is not None and jnp.issubdtype(x.dtype, jnp.floating):
+            return x.astype(dtype)
+        return x
+
+    if steps == 1:  # one chunk per device: no buffers to fill
+        return {k: storage(v) for k, v in chunk_fn(placed, cage_r).items()}, placed
+
+    host = None if isinstance(points, jax.Array) else np.asarray(points)
+    if host is None:  # slice the chunks on the devices, from shards padded to whole chunks
+        local = _pad_fn(mesh, n_local, padded)(placed) if padded != n_local else placed
+        slice_fn = _slice_fn(mesh, chunk)
+    step_sharding = point_sharding(mesh, 2)
+
+    def step_points(step):
+        if host is None:
+            return slice_fn(local, np.int32(step))
+        start, stop = step * chunk, min((step + 1) * chunk, n_local)
+        rows = np.arange(chunk)
+        rows = np.where(rows < stop - start, start + rows, start)  # pad with the chunk's first point
+        index = (np.arange(d)[:, None] * n_local + rows[None, :]).reshape(-1)
+        return jax.device_put(host[index], step_sharding)  # host to device only
+
+    write_fn = _write_fn(mesh, chunk)
+    buffers = None
+    bar = progress_bar(n, progress, f"bind {method.name} on {d} device(s)", unit="pt")
     for step in range(steps):
-        buffers = step_fn(local, buffers, cage_r, jnp.asarray(step, dtype=jnp.int32))
+        out = chunk_fn(step_points(step), cage_r)
+        if buffers is None:  # the output buffers, split like the points, allocated on the devices
+            shapes = tuple(sorted((k, (d * padded, *v.shape[1:]), str(storage(v).dtype)) for k, v in out.items()))
+            buffers = _zeros_fn(mesh, shapes)()
+        buffers = write_fn(buffers, out, np.int32(step))
         if bar is not None:
             jax.block_until_ready(buffers)
             bar.update(min(chunk, n_local - step * chunk) * d)
