@@ -19,6 +19,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._cage import Cage, CageError, array_fingerprint, float64_fingerprint
 from ._errors import CagejaxError, OptionError, SolverError
 from ._io import atomic_output
+from . import _sharding
 from ._progress import progress_bar
 from ._registry import Method, get_method
 
@@ -53,9 +54,9 @@ class Binding(eqx.Module):
     method: str = eqx.field(static=True)
     options: tuple[tuple[str, Any], ...] = eqx.field(static=True)
     cage: Cage
-    points: Float[Array, "n 3"]
-    weights: Float[Array, "n c"]
-    extra: dict[str, Array]
+    points: Float[Array | np.ndarray, "n 3"]  # NumPy memory maps for `load_binding(mmap=True)`
+    weights: Float[Array | np.ndarray, "n c"]
+    extra: dict[str, Array | np.ndarray]
 
     @property
     def n_points(self) -> int:
@@ -65,14 +66,32 @@ class Binding(eqx.Module):
     def options_dict(self) -> dict[str, Any]:
         return dict(self.options)
 
-    def deform(self, deformed_vertices: Float[ArrayLike, "*batch c 3"]) -> Float[Array, "*batch n 3"]:
-        """Deformed points for deformed cage vertices `(c, 3)`, or a batch `(..., c, 3)`."""
+    def deform(
+        self,
+        deformed_vertices: Float[ArrayLike, "*batch c 3"],
+        *,
+        chunk_size: int | None = None,
+        progress: bool | None = None,
+    ) -> Float[Array | np.ndarray, "*batch n 3"]:
+        """Deformed points for deformed cage vertices `(c, 3)`, or a batch `(..., c, 3)`.
+
+        A binding split over devices (`bind(..., devices=...)`) returns points split the same
+        way. `chunk_size`: pose that many points at a time into a NumPy array (for a binding
+        mapped from a folder, `load_binding(..., mmap=True)`), with a progress bar (`progress`).
+        """
         deformed = jnp.asarray(deformed_vertices)
         c = self.cage.n_vertices
         if deformed.ndim < 2 or deformed.shape[-2:] != (c, 3):
             raise BindingError(f"deformed cage vertices must have shape (..., {c}, 3), got {deformed.shape}")
         if not jnp.issubdtype(deformed.dtype, jnp.floating):
             deformed = deformed.astype(self.weights.dtype)
+        if chunk_size is not None:
+            from ._binding_folder import deform_in_chunks
+
+            return deform_in_chunks(self, deformed, chunk_size=chunk_size, progress=progress)
+        mesh = _sharding.mesh_of(self.weights)
+        if mesh is not None:
+            return _sharding.deform(self, deformed, mesh)
         pose = get_method(self.method).pose
         if pose is None:
             return linear_pose(self, deformed)  # handles batch dimensions itself
@@ -108,10 +127,16 @@ class Binding(eqx.Module):
                 f"differ, by up to {dev.max() / diag:.3g} of the cage diagonal (points fingerprint differs)"
             )
 
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, *, folder: bool = False) -> None:
         """Write the binding to an `.npz` file with its method, options, rest cage and the
         fingerprints of the cage and points. The file is written atomically: to a temporary
-        file in the same folder, renamed over `path` only when complete."""
+        file in the same folder, renamed over `path` only when complete. With `folder=True`, to a
+        binding folder instead (one `.npy` per array, see `load_binding`)."""
+        if folder:
+            from ._binding_folder import save_folder
+
+            save_folder(self, path)
+            return
         weights = np.asarray(self.weights)
         meta = {
             "format": BINDING_FORMAT,
@@ -216,16 +241,26 @@ def load_binding(
     path: str | os.PathLike,
     cage: Cage | None = None,
     points: Float[ArrayLike, "n 3"] | None = None,
+    *,
+    mmap: bool = False,
 ) -> Binding:
     """Read a binding written by `Binding.save`, validating everything in it (metadata, array
     shapes and dtypes, finite values, fingerprints of the stored cage and points, that it can
     pose); `BindingError` names the problem. With `cage` (resp. `points`), also check that it
-    is the rest cage (resp. the points) the binding was made for."""
+    is the rest cage (resp. the points) the binding was made for.
+
+    A binding folder (`bind(..., out=...)`, `Binding.save(..., folder=True)`) with `mmap=True`
+    keeps its per-point arrays as read-only NumPy memory maps; pose it with
+    `binding.deform(..., chunk_size=...)`."""
     path = Path(path)
+    if path.is_dir():
+        from ._binding_folder import load_folder
+
+        return load_folder(path, cage=cage, mmap=mmap)
+    if mmap:
+        raise OptionError(f"{path}: mmap=True needs a binding folder, not an .npz file")
     if not path.exists():
         raise BindingError(f"no such binding file: {path}")
-    if path.is_dir():
-        raise BindingError(f"{path}: is a folder, not a binding file")
     members = _read_members(path)
     meta = _check_meta(path, members)
     cv, ct, cq = members["cage_vertices"], members["cage_triangles"], members["cage_quads"]
@@ -396,6 +431,8 @@ def bind(
     dtype=None,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     progress: bool | None = None,
+    devices=None,
+    out: str | os.PathLike | None = None,
     **options,
 ) -> Binding:
     """Compute the coordinates of `points` with respect to the rest `cage` (the *bind* step).
@@ -411,6 +448,11 @@ def bind(
       progress bar, memory bounded by the chunk).
     - `progress`: show a progress bar (`None`: on a terminal, when the work is long): over the
       chunks of a pointwise method, or the solver's own (e.g. LBC iterations, BBW handles).
+    - `devices`: `None` (the default device), `"all"`, a list of devices or a
+      `jax.sharding.Mesh` (axes `"points"`, optionally `"poses"`): split the points, the weights
+      and later the posed points over them (see `cagejax._sharding`).
+    - `out`: a folder: write the binding there chunk by chunk (weights memory-mapped, for models
+      whose weights do not fit in memory) and return it mapped (see `load_binding(mmap=True)`).
     - `**options`: method options (see `cagejax.methods()[method].options`).
 
     **Returns:** a `Binding`; `binding.deform(deformed_cage_vertices)` poses the points.
@@ -426,6 +468,18 @@ def bind(
     if progress is not None and not isinstance(progress, bool):
         raise OptionError(f"progress must be True, False or None, got {progress!r}")
     cage = _as_cage(cage)
+    if out is not None:
+        from ._binding_folder import bind_to_folder
+
+        if devices is not None:
+            raise OptionError("bind: give either devices= or out=, not both")
+        return bind_to_folder(m, points, cage, options, out, dtype=dtype,
+                              chunk_size=chunk_size, progress=progress)  # fmt: skip
+    if devices is not None:
+        from ._sharding import bind_sharded
+
+        return bind_sharded(m, points, cage, options, dtype=dtype, chunk_size=chunk_size,
+                            progress=progress, devices=devices)  # fmt: skip
     checked = _check_points(points)
     traced = isinstance(checked, jax.core.Tracer) or any(
         isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(cage)
@@ -438,7 +492,9 @@ def bind(
     else:
         if not jnp.issubdtype(checked.dtype, jnp.floating):
             checked = checked.astype(np.asarray(cage.vertices).dtype)
-        out = _bind_pointwise(m, checked, cage, options, chunk_size, progress)
+        from ._sharding import bind_pointwise, default_mesh  # on the device, no host copies
+
+        out, _ = bind_pointwise(m, checked, cage, options, chunk_size, progress, default_mesh(), dtype=dtype)
     if "weights" not in out:
         raise RuntimeError(f"method {method!r} returned no 'weights'")
     if dtype is not None:
