@@ -393,36 +393,6 @@ def _jitted_compute(name: str, option_items: tuple):
     return jax.jit(functools.partial(method.compute, **dict(option_items)))
 
 
-def _bind_pointwise(method: Method, points, cage: Cage, options, chunk_size: int, progress):
-    key = _hashable(options)
-    compute = (
-        _jitted_compute(method.name, key)
-        if key is not None
-        else jax.jit(functools.partial(method.compute, **options))
-    )
-    n = points.shape[0]
-    if n <= chunk_size:
-        return dict(compute(points, cage))
-    bar = progress_bar(n, progress, f"bind {method.name}", unit="pt")
-    result: dict[str, np.ndarray] = {}
-    for start in range(0, n, chunk_size):
-        chunk = points[start : start + chunk_size]
-        m = chunk.shape[0]
-        if m < chunk_size:  # pad so that every chunk reuses one compilation
-            chunk = np.concatenate([chunk, np.repeat(chunk[:1], chunk_size - m, axis=0)])
-        out = compute(chunk, cage)
-        for k, v in out.items():
-            v = np.asarray(v)
-            if k not in result:  # one output buffer per array: no list of parts to concatenate
-                result[k] = np.empty((n, *v.shape[1:]), dtype=v.dtype)
-            result[k][start : start + m] = v[:m]
-        if bar is not None:
-            bar.update(m)
-    if bar is not None:
-        bar.close()
-    return {k: jnp.asarray(v) for k, v in result.items()}
-
-
 def bind(
     points: ArrayLike,
     cage: Cage | tuple,

@@ -282,7 +282,7 @@ def test_load_validates_everything(tmp_path, green_file):
         cj.load_binding(tmp_path / "array.npy")
     with pytest.raises(cj.BindingError, match="no such binding file"):
         cj.load_binding(tmp_path / "missing.npz")
-    with pytest.raises(cj.BindingError, match="is a folder"):
+    with pytest.raises(cj.BindingError, match="not a binding folder"):
         cj.load_binding(tmp_path)
     assert cj.load_binding(_write(tmp_path / "same.npz", good)).method == "green"
 
