@@ -396,7 +396,7 @@ def _jitted_compute(name: str, option_items: tuple):
 def bind(
     points: ArrayLike,
     cage: Cage | tuple,
-    method: str = "mvc",
+    method="mvc",
     *,
     dtype=None,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
@@ -411,7 +411,9 @@ def bind(
 
     - `points`: `(n, 3)` model vertices (or any points).
     - `cage`: a `Cage`, or a `(vertices, triangles[, quads])` tuple (validated).
-    - `method`: a registered coordinate type (see `cagejax.methods()`).
+    - `method`: a registered coordinate type by name (see `cagejax.methods()`), or a value of
+      one, e.g. `cagejax.coordinates.Green(exterior=True)` (its fields are the options; keyword
+      `options` given here override them).
     - `dtype`: storage dtype of the coordinates (e.g. `"float32"` to halve memory); by default
       that of the computation.
     - `chunk_size`: pointwise methods bind this many points per compiled call (host loop with a
@@ -430,6 +432,9 @@ def bind(
     Under `jax.jit`/`jax.grad` (traced points or cage) binding runs as one traced computation,
     so it is differentiable with respect to the points and the rest cage for pointwise methods.
     """
+    if not isinstance(method, str) and hasattr(method, "method_name"):  # a value, e.g. `MVC()`
+        options = {**method.options, **options}
+        method = method.method_name
     m = get_method(method)
     options = m.check_options(options)
     dtype = _check_dtype(dtype)

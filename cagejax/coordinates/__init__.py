@@ -23,3 +23,21 @@ from ._qmvc import qmvc as qmvc
 from ._sbc import sbc as sbc
 from ._somigliana import somigliana as somigliana
 from ._somigliana import somigliana_deform as somigliana_deform
+from ._types import CoordinateType as CoordinateType
+
+from ._types import CLASS_NAMES as _CLASS_NAMES  # isort: skip
+from ._types import _value_class  # isort: skip
+
+MVC = _value_class("mvc", "MVC")
+SBC = _value_class("sbc", "SBC")
+PMVC = _value_class("pmvc", "PMVC")
+QMVC = _value_class("qmvc", "QMVC")
+Green = _value_class("green", "Green")
+QGC = _value_class("qgc", "QGC")
+Somigliana = _value_class("somigliana", "Somigliana")
+MEC = _value_class("mec", "MEC")
+MLC = _value_class("mlc", "MLC")
+Harmonic = _value_class("harmonic", "Harmonic")
+BBW = _value_class("bbw", "BBW")
+LBC = _value_class("lbc", "LBC")
+del _value_class
