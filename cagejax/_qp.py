@@ -18,6 +18,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ._errors import SolverError
+from ._host_solve import host_solve
 from ._progress import progress_bar
 from .embedding import lu_solve_columns
 
@@ -259,31 +260,13 @@ def box_qp_solve(problem: BoxQP, boundary_values, progress: bool | None = False)
     """JAX-facing solve of `problem` for `boundary_values (b, k)` -> `w (m, k)`, with a custom VJP
     (see `BoxQP.adjoint`); works under `jit` (host callbacks; `progress` only in plain calls)."""
     g = jnp.asarray(boundary_values)
-    dtype = g.dtype
-    k = g.shape[1]
-    if not isinstance(g, jax.core.Tracer):  # plain call: no callback, no tracing
-        return jnp.asarray(np.asarray(problem.solve(np.asarray(g), progress)[0], dtype=dtype))
+    dtype, k = g.dtype, g.shape[1]
 
-    def host_solve(x):
+    def forward(x):
         w, inactive = problem.solve(x)
         return np.asarray(w, dtype=dtype), inactive
 
-    def host_adjoint(r, inactive):
-        return np.asarray(problem.adjoint(r, inactive), dtype=dtype)
-
-    shapes = (jax.ShapeDtypeStruct((problem.m, k), dtype), jax.ShapeDtypeStruct((problem.m, k), jnp.bool_))
-
-    @jax.custom_vjp
-    def apply(g):
-        return jax.pure_callback(host_solve, shapes, g)[0]
-
-    def fwd(g):
-        w, inactive = jax.pure_callback(host_solve, shapes, g)
-        return w, inactive
-
-    def bwd(inactive, r):
-        out = jax.ShapeDtypeStruct((len(problem.b), k), dtype)
-        return (jax.pure_callback(host_adjoint, out, r, inactive),)
-
-    apply.defvjp(fwd, bwd)
-    return apply(g)
+    out = jax.ShapeDtypeStruct((problem.m, k), dtype)
+    inactive = jax.ShapeDtypeStruct((problem.m, k), jnp.bool_)
+    return host_solve(forward, lambda inact, r: problem.adjoint(r, inact), g, out, (inactive,),
+                      plain=lambda x: problem.solve(x, progress)[0])  # fmt: skip

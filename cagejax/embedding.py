@@ -33,6 +33,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._cage import Cage
 from ._errors import CagejaxError
+from ._host_solve import host_solve
 from ._registry import Option, choice, real
 
 
@@ -959,29 +960,8 @@ def harmonic_solve(L, boundary_indices: ArrayLike, boundary_values: Float[ArrayL
 
 def _dirichlet_apply(solver: DirichletSolver, g):
     dtype = g.dtype
-    if not isinstance(g, jax.core.Tracer):  # plain call: no callback, no tracing
-        return jnp.asarray(np.asarray(solver.solve(np.asarray(g)), dtype=dtype))
-
-    def host_solve(x):
-        return np.asarray(solver.solve(x), dtype=dtype)
-
-    def host_adjoint(r):
-        return np.asarray(solver.adjoint(r), dtype=dtype)
-
-    @jax.custom_vjp
-    def apply(g):
-        out = jax.ShapeDtypeStruct((solver.m, g.shape[1]), dtype)
-        return jax.pure_callback(host_solve, out, g)
-
-    def fwd(g):
-        return apply(g), None
-
-    def bwd(_, r):
-        out = jax.ShapeDtypeStruct((len(solver.b), r.shape[1]), dtype)
-        return (jax.pure_callback(host_adjoint, out, r),)
-
-    apply.defvjp(fwd, bwd)
-    return apply(g)
+    out = jax.ShapeDtypeStruct((solver.m, g.shape[1]), dtype)
+    return host_solve(lambda x: (np.asarray(solver.solve(x), dtype=dtype),), solver.adjoint, g, out)
 
 
 # ------------------------------------------------------------------------------------------------

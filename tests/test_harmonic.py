@@ -86,3 +86,18 @@ def test_spot_matches_libigl():
     assert np.abs(H - ref).max() <= 1e-8
     binding = cj.bind(np.asarray(mesh.vertices), spot_cage, method="harmonic", embedding=(V, T), outside="clamp")
     np.testing.assert_allclose(binding.deform(spot_cage.vertices), mesh.vertices, atol=1e-9)
+
+
+def test_gradient_wrt_boundary_values_matches_finite_differences():
+    import jax
+    from jax.test_util import check_grads
+
+    V, T, bi, bv = prepared("cube")
+    probe = jnp.asarray(np.random.default_rng(2).standard_normal((len(V), 2)))
+
+    def f(g):
+        return jnp.sum(probe * harmonic_mesh_weights(V, T, bi, g) ** 2)
+
+    g0 = jnp.asarray(bv[:, :2])
+    check_grads(f, (g0,), order=1, modes=("rev",), atol=1e-6, rtol=1e-6, eps=1e-6)
+    np.testing.assert_allclose(jax.jit(f)(g0), f(g0), rtol=1e-12)  # the traced (callback) path
