@@ -44,12 +44,12 @@ def compile_cache_dir(disabled: bool = False) -> Path | None:
     return Path(base) / "cagejax" / "jax"
 
 
-def _configure_jax(args) -> None:
+def _configure_jax(args, *, command: bool) -> None:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
     folder = compile_cache_dir(args.no_compile_cache)
-    if folder is None:
+    if folder is None or not command:  # `main([...])` called from Python leaves the cache alone
         return
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -70,8 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name in _SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
     for p in sub.choices.values():  # the global flags after the subcommand too
-        p.add_argument("--float32", action="store_true", default=argparse.SUPPRESS, help=FLOAT32_HELP)
-        p.add_argument("--no-compile-cache", action="store_true", default=argparse.SUPPRESS, help=NO_CACHE_HELP)
+        for flag, help_text in (("--float32", FLOAT32_HELP), ("--no-compile-cache", NO_CACHE_HELP)):
+            if flag not in p._option_string_actions:
+                p.add_argument(flag, action="store_true", default=argparse.SUPPRESS, help=help_text)
     return parser
 
 
@@ -91,6 +92,8 @@ def _runtime_message(err: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line on `argv` (default `sys.argv[1:]`); returns the exit code. The
+    persistent compilation cache is used when run as a command (`argv=None`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -103,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     # a check failing inside a host callback is reported below in one line: not also logged
     logging.getLogger("jax._src.callback").setLevel(logging.CRITICAL)
     try:
-        _configure_jax(args)
+        _configure_jax(args, command=argv is None)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"cagejax {args.command}: interrupted", file=sys.stderr)
