@@ -13,6 +13,7 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -131,7 +132,14 @@ def animate(
     times = np.asarray(times, dtype=float).reshape(-1)
     if times.size == 0 or not np.all(np.isfinite(times)):
         raise AnimationError("frame times must be a non-empty array of finite numbers")
-    cages = interpolate_keyframes(key_times, jnp.stack(verts), times, interpolation)
+    if interpolation not in INTERPOLATIONS:
+        raise OptionError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+    return _animate(binding, jnp.asarray(key_times), jnp.stack(verts), jnp.asarray(times), interpolation)
+
+
+@eqx.filter_jit
+def _animate(binding, key_times, key_vertices, times, interpolation):
+    cages = _interpolate(key_times, key_vertices, times, interpolation)
     return jax.vmap(binding.deform)(cages)
 
 

@@ -404,10 +404,7 @@ class MultiBinding(eqx.Module):
             )
         if not jnp.issubdtype(vertices.dtype, jnp.floating):
             vertices = vertices.astype(self.rest_vertices.dtype)
-        fn = self._deform_one
-        for _ in range(vertices.ndim - 2):
-            fn = jax.vmap(fn)
-        return fn(vertices)
+        return _deform(self, vertices)
 
     def leaf_vertices(
         self,
@@ -465,6 +462,14 @@ class MultiBinding(eqx.Module):
 
 def _face_tuple(faces) -> tuple[tuple[int, ...], ...]:
     return tuple(tuple(int(i) for i in f) for f in np.asarray(faces).tolist())
+
+
+@eqx.filter_jit
+def _deform(mb: MultiBinding, vertices):
+    fn = mb._deform_one
+    for _ in range(vertices.ndim - 2):
+        fn = jax.vmap(fn)
+    return fn(vertices)
 
 
 def _binding_meta(b: Binding) -> dict[str, Any]:
@@ -580,12 +585,12 @@ def _method_list(methods, n_leaves: int) -> list[tuple[str, dict[str, Any]]]:
 
 
 def _bind_bucketed(points: np.ndarray, cage: Cage, method: str, dtype, options) -> Binding:
-    """`cagejax.bind`, with a pointwise method's points padded to a power of two (at least 64)
+    """`cagejax.bind`, with a pointwise method's points padded to a power of two (at least 256)
     so that leaves and blend zones of different sizes reuse few compilations."""
     m = len(points)
     if not get_method(method).properties.pointwise:
         return bind_cage(points, cage, method, dtype=dtype, **options)
-    size = max(64, 1 << int(np.ceil(np.log2(m))))
+    size = max(256, 1 << int(np.ceil(np.log2(m))))
     padded = np.concatenate([points, np.repeat(points[:1], size - m, axis=0)])
     b = bind_cage(padded, cage, method, dtype=dtype, **options)
     return Binding(

@@ -26,10 +26,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._binding import Binding, bind
@@ -71,8 +71,8 @@ def rotation_matrix(axis_angle: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*
     return eye + a * k + b * (k @ k)
 
 
-def _residuals(cage_flat, args):
-    rig, targets, joint_targets, prior = args
+def _residuals(cage_flat, rig, data):
+    targets, joint_targets, prior = data
     cage = cage_flat.reshape(prior.shape)
     r_points = rig.binding.deform(cage) - targets
     r_joints = jnp.sqrt(rig.joint_weight) * (rig.joint_binding.deform(cage) - joint_targets)
@@ -164,10 +164,17 @@ class SkeletonRig(eqx.Module):
         if (transforms is None) == (rotations is None):
             raise OptionError("give exactly one of transforms or rotations")
         if rotations is not None:
-            transforms = self.forward_kinematics(rotations, root_translation)
+            rotations = jnp.asarray(rotations)
+            if rotations.shape != (self.n_bones, 3, 3):
+                raise SkeletonError(f"rotations must have shape ({self.n_bones}, 3, 3), got {rotations.shape}")
+            shift = jnp.zeros(3, rotations.dtype) if root_translation is None else jnp.asarray(root_translation)
+            return _pose_rotations(self, rotations, shift)
         transforms = jnp.asarray(transforms)
         if transforms.shape != (self.n_bones, 4, 4):
             raise SkeletonError(f"transforms must have shape ({self.n_bones}, 4, 4), got {transforms.shape}")
+        return _pose_transforms(self, transforms)
+
+    def _fit(self, transforms: Float[Array, "B 4 4"]) -> tuple[Float[Array, "c 3"], Float[Array, "n 3"]]:
         dtype = jnp.result_type(transforms.dtype, self.offset.dtype)
         t34 = transforms[:, :3, :].astype(dtype)
         points = self.binding.points.astype(dtype)
@@ -183,17 +190,60 @@ class SkeletonRig(eqx.Module):
                + self.reg * prior)  # fmt: skip
         cage = jsl.cho_solve((self.cholesky.astype(dtype), True), rhs)
         if self.nonlinear:
-            solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
-            sol = optx.least_squares(
-                _residuals,
-                solver,
-                cage.reshape(-1),
-                args=(self, targets, joint_targets, prior),
-                max_steps=self.max_steps,
-                throw=False,
-            )
-            cage = sol.value.reshape(cage.shape)
+            cage = _levenberg_marquardt(self, cage, (targets, joint_targets, prior))
         return cage, self.binding.deform(cage)
+
+
+def _levenberg_marquardt(rig: SkeletonRig, start: Array, data) -> Array:
+    """Minimise `|r(C)|^2` (the `_residuals`) by Levenberg-Marquardt from `start`, then one Newton
+    step whose derivative is the implicit-function-theorem derivative of the minimiser
+    (`dC/dtheta = -H^{-1} d(grad)/dtheta`), so gradients do not flow through the iterations."""
+    shape = start.shape
+    frozen = jax.lax.stop_gradient((rig, data))
+
+    def cost(x):
+        r = _residuals(x, *frozen)
+        return jnp.sum(r * r)
+
+    def body(state):
+        x, mu, k, _, c = state
+        r = _residuals(x, *frozen)
+        jac = jax.jacfwd(_residuals)(x, *frozen)
+        jtj = jac.T @ jac
+        g = jac.T @ r
+        damp = mu * jnp.mean(jnp.diag(jtj))
+        step = jnp.linalg.solve(jtj + damp * jnp.eye(x.shape[0], dtype=x.dtype), -g)
+        trial = x + step
+        c_trial = cost(trial)
+        better = c_trial < c
+        x = jnp.where(better, trial, x)
+        small = jnp.linalg.norm(step) <= 1e-12 * (1.0 + jnp.linalg.norm(x))
+        return x, jnp.where(better, mu * 0.3, mu * 4.0), k + 1, small, jnp.where(better, c_trial, c)
+
+    def cond(state):
+        _, _, k, done, _ = state
+        return (k < rig.max_steps) & ~done
+
+    x0 = jax.lax.stop_gradient(start.reshape(-1))
+    state = (x0, jnp.asarray(1e-3, x0.dtype), jnp.asarray(0), jnp.asarray(False), cost(x0))
+    x_star = jax.lax.stop_gradient(jax.lax.while_loop(cond, body, state)[0])
+
+    def grad_x(x, rig, data):
+        return jax.grad(lambda y: 0.5 * jnp.sum(_residuals(y, rig, data) ** 2))(x)
+
+    hess = jax.lax.stop_gradient(jax.jacfwd(grad_x)(x_star, *frozen))
+    newton = x_star - jnp.linalg.solve(hess, grad_x(x_star, rig, data))
+    return newton.reshape(shape)
+
+
+@eqx.filter_jit
+def _pose_transforms(rig: SkeletonRig, transforms):
+    return rig._fit(transforms)
+
+
+@eqx.filter_jit
+def _pose_rotations(rig: SkeletonRig, rotations, shift):
+    return rig._fit(rig.forward_kinematics(rotations, shift))
 
 
 def _topological(parent_bone: tuple[int, ...]) -> list[int]:

@@ -76,21 +76,23 @@ def test_affine_reproduction(split_l, points_l, bound_mixed):
     np.testing.assert_allclose(out, p @ s.T + t, atol=1e-10 * split_l.diagonal)
 
 
-def test_c1_across_shared_face_l_prism(split_l):
+@pytest.mark.parametrize(
+    "methods", [["mvc", "green"], pytest.param("mvc", marks=pytest.mark.slow)], ids=["mvc+green", "mvc"]
+)
+def test_c1_across_shared_face_l_prism(split_l, methods):
     eps = 1e-4
     lines = [
         _line_across([1.0, y, z], [1.0, 0.0, 0.0], eps) for y, z in ((0.43, 0.57), (0.2, 0.8), (0.7, 0.3))
     ]
     p = np.concatenate(lines)
     deformed = _smooth_deformation(split_l.vertices)
-    for methods in ("mvc", ["mvc", "green"]):
-        blended = np.asarray(mcj.bind(p, split_l, methods, blend_width=0.1).deform(deformed)).reshape(3, 5, 3)
-        raw = np.asarray(mcj.bind(p, split_l, methods, blend_width=0.0).deform(deformed)).reshape(3, 5, 3)
-        for line_b, line_r in zip(blended, raw, strict=True):
-            kink, jump = _kink_and_jump(line_b, eps)
-            assert kink < 1e-3 and jump < 4 * eps  # C1: one-sided slopes agree to O(eps)
-            raw_kink, _ = _kink_and_jump(line_r, eps)
-            assert raw_kink > 0.05  # without the blend each leaf alone has a kink (or a jump)
+    blended = np.asarray(mcj.bind(p, split_l, methods, blend_width=0.1).deform(deformed)).reshape(3, 5, 3)
+    raw = np.asarray(mcj.bind(p, split_l, methods, blend_width=0.0).deform(deformed)).reshape(3, 5, 3)
+    for line_b, line_r in zip(blended, raw, strict=True):
+        kink, jump = _kink_and_jump(line_b, eps)
+        assert kink < 1e-3 and jump < 4 * eps  # C1: one-sided slopes agree to O(eps)
+        raw_kink, _ = _kink_and_jump(line_r, eps)
+        assert raw_kink > 0.05  # without the blend each leaf alone has a kink (or a jump)
 
 
 @pytest.mark.slow

@@ -140,6 +140,14 @@ def test_green_coupling_gauss_newton(bar):
     linear = sk.bind_skeleton(cj.bind(points, cage.triangulated(), "mvc"), joints, bones)
     _, p_lin = linear.pose(transforms)
     assert float(jnp.sum((p - lbs) ** 2)) < float(jnp.sum((p_lin - lbs) ** 2))
+    # gradients through the solve (implicit function theorem) match finite differences
+
+    def loss(axis_angles):
+        _, q = rig.pose(rotations=sk.rotation_matrix(axis_angles))
+        return jnp.sum((q - lbs) ** 2)
+
+    check_grads(jax.jit(loss), (jnp.array([[0.0, 0.1, 0.0], [0.0, 0.0, 0.3], [0.1, 0.0, 0.2]]),), order=1,
+                modes=("rev",), atol=1e-6, rtol=1e-6)  # fmt: skip
 
 
 def test_errors(bar, rig_mvc):
