@@ -5,34 +5,29 @@ from __future__ import annotations
 import sys
 import time
 
-from ._cli_core import _add_bind_arguments, _bind, _load_rest
+from ._cli_core import _add_bind_arguments, _bind, _check_against_binding, _load_rest, parse_method_options
 
 
 def _cmd_view(args) -> int:
-    from . import load_binding
+    from . import BindingError, OptionError, load_binding
     from ._view import view
 
-    mesh, cage = _load_rest(args)  # every input is checked before the server starts
+    if args.port is not None and not 0 < args.port < 65536:
+        raise OptionError(f"--port must be in 1..65535, got {args.port}")
+    if args.binding is None:  # every input is checked before the server starts
+        options = parse_method_options(args.method or "mvc", args.option)
+        args.method = args.method or "mvc"
+    mesh, cage = _load_rest(args)
     if args.binding:
-        if args.option:
-            raise ValueError("--option cannot be combined with --binding (the binding fixes the method)")
         binding = load_binding(args.binding, cage=cage)
+        _check_against_binding(args, binding)
         if binding.n_points != mesh.vertices.shape[0]:
             n = mesh.vertices.shape[0]
-            raise ValueError(f"binding {args.binding} has {binding.n_points} points, the model has {n}")
+            raise BindingError(f"binding {args.binding} has {binding.n_points} points, the model has {n}")
     else:
-        binding = _bind(args, mesh, cage)
-    if args.port is not None and not 0 < args.port < 65536:
-        raise ValueError(f"--port must be in 1..65535, got {args.port}")
-    viewer = view(
-        mesh,
-        cage,
-        binding=binding,
-        port=args.port,
-        open_browser=not args.no_browser,
-        output_dir=args.output_dir,
-        up=args.up,
-    )
+        binding = _bind(args, mesh, cage, options)
+    viewer = view(mesh, cage, binding=binding, port=args.port, open_browser=not args.no_browser,
+                  output_dir=args.output_dir, up=args.up)  # fmt: skip
     print(f"cagejax view: serving {viewer.url} (Ctrl-C stops)", flush=True)
     try:
         while True:
@@ -55,5 +50,5 @@ def register(sub) -> None:
         "--up", default="+y", choices=["+x", "-x", "+y", "-y", "+z", "-z"], help="up axis of the model"
     )
     p.add_argument("--output-dir", default=".", help="folder for the panel's saved files (default: .)")
-    _add_bind_arguments(p)
+    _add_bind_arguments(p, default_method=None)
     p.set_defaults(func=_cmd_view)

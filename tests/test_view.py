@@ -167,6 +167,32 @@ def test_server_binds_loopback_and_arrays_follow_edits(editor, spot):
     assert f'<iframe src="{editor.url}"' in editor._repr_html_()  # shown inline in a notebook
 
 
+def test_gizmo_rotation_turns_the_selection_about_its_centroid(editor, spot):
+    from types import SimpleNamespace
+
+    _, cage = spot
+    v = np.asarray(cage.vertices)
+    sel = [int(i) for i in _head_vertices(cage)]
+    editor.select(sel)
+    center = v[sel].mean(axis=0)
+    q = np.array([np.cos(0.2), 0.0, np.sin(0.2), 0.0])  # 0.4 rad about y
+    shift = np.array([0.0, 0.0, 0.05 * cage.diagonal()])
+    client = object()  # events from a browser carry a client; the editor's own moves do not
+    for phase, wxyz, position in (("start", [1.0, 0, 0, 0], center), ("update", q, center + 0.5 * shift),
+                                  ("end", q, center + shift)):  # fmt: skip
+        target = SimpleNamespace(wxyz=np.asarray(wxyz, float), position=np.asarray(position))
+        editor._gizmo_moved(SimpleNamespace(client=client, phase=phase, target=target))
+    expected = v.copy()
+    expected[sel] = (v[sel] - center) @ quaternion_matrix(q).T + center + shift
+    np.testing.assert_allclose(editor.deformed_cage, expected, atol=1e-12 * cage.diagonal())
+    np.testing.assert_allclose(
+        editor.deformed_model, np.asarray(editor.binding.deform(expected)), atol=1e-12 * cage.diagonal()
+    )
+    editor.undo()  # one undo step for the drag
+    np.testing.assert_allclose(editor.deformed_cage, v)
+    editor.select([])
+
+
 def test_float32_binding_poses_in_float32(editor, spot):
     mesh, cage = spot
     binding = cj.bind(mesh.vertices, cage, method="mvc", dtype="float32")
@@ -183,14 +209,16 @@ def test_float32_binding_poses_in_float32(editor, spot):
 def test_panel_option_text_parses_like_the_command_line():
     from cagejax._view._viewer import _parse_option_text
 
-    assert _parse_option_text("eps=1e-9, batch_size=None; exterior=true") == {
+    assert _parse_option_text("eps=1e-9, batch_size=None; exterior=true", "green") == {
         "eps": 1e-9,
         "batch_size": None,
         "exterior": True,
     }
-    assert _parse_option_text("  ") == {}
-    with pytest.raises(ValueError, match="KEY=VALUE"):
-        _parse_option_text("eps")
+    assert _parse_option_text("  ", "mvc") == {}
+    with pytest.raises(cj.OptionError, match="KEY=VALUE"):
+        _parse_option_text("eps", "mvc")
+    with pytest.raises(cj.OptionError, match="exterior"):
+        _parse_option_text("exterior=true", "mvc")
 
 
 @pytest.mark.slow
@@ -243,7 +271,7 @@ def test_failed_bind_keeps_the_previous_binding(editor):
         future.result(timeout=120)
     assert editor.binding is before
     assert "n_samples" in editor.last_error
-    with pytest.raises(KeyError, match="unknown coordinate method"):
+    with pytest.raises(cj.CagejaxError, match="unknown coordinate method"):
         editor.rebind("nosuch")
 
 
@@ -503,6 +531,14 @@ def test_cli_bad_input_fails_before_serving(small_files, capsys):
     assert "unknown coordinate method" in capsys.readouterr().err
     assert main([*args, "-O", "bogus=1"]) == 1
     assert "unknown option" in capsys.readouterr().err
+    other = shapes.cube(2.0)  # a binding made for another rest cage
+    binding = cj.Binding(method="mvc", options=(), cage=other, points=jnp.zeros((4, 3)),
+                         weights=jnp.full((4, 8), 0.125), extra={})  # fmt: skip
+    binding.save(small_files / "other.npz")
+    assert main([*args, "--binding", str(small_files / "other.npz")]) == 1
+    assert "does not match" in capsys.readouterr().err
+    assert main([*args, "--port", "70000"]) == 1
+    assert "--port must be in 1..65535" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -94,11 +94,12 @@ def _as_cage(cage) -> Cage:
     )
 
 
-def _parse_option_text(text: str) -> dict:
-    from .._cli_core import _parse_options
+def _parse_option_text(text: str, method: str) -> dict:
+    """The panel's `key=value, key=value` options of `method`, parsed like the command line's."""
+    from .._cli_core import parse_method_options
 
     pairs = [p.strip() for p in text.replace(";", ",").split(",") if p.strip()]
-    return _parse_options(pairs)
+    return parse_method_options(method, pairs)
 
 
 def _edges(cage: Cage) -> np.ndarray:
@@ -454,6 +455,12 @@ class Viewer:
             value = "off" if axis is None else axis
             if self._gui_mirror.value != value:
                 self._gui_mirror.value = value
+            partners = self._edits.partners
+            self._gui_mirror_info.content = (
+                ""
+                if partners is None
+                else f"{int((partners >= 0).sum())} of {self._edits.n} cage vertices have a mirror partner"
+            )
 
     def undo(self) -> bool:
         with self._lock:
@@ -613,7 +620,8 @@ class Viewer:
             bind_button.on_click(
                 g(
                     lambda _: self.rebind(
-                        self._gui_method.value, **_parse_option_text(self._gui_options.value)
+                        self._gui_method.value,
+                        **_parse_option_text(self._gui_options.value, self._gui_method.value),
                     )
                 )
             )
@@ -624,6 +632,7 @@ class Viewer:
             reset = gui.add_button("Reset cage")
             clear = gui.add_button("Clear selection")
             self._gui_mirror = gui.add_dropdown("Mirror", ("off", "x", "y", "z"), initial_value="off")
+            self._gui_mirror_info = gui.add_markdown("")
             self._gui_undo.on_click(g(lambda _: self.undo()))
             self._gui_redo.on_click(g(lambda _: self.redo()))
             reset.on_click(g(lambda _: self.reset()))
@@ -742,6 +751,7 @@ def view(
             raise ViewerError(
                 f"binding has {binding.n_points} points, the model has {len(vertices)} vertices"
             )
+        binding.check_points(vertices)  # the model's own vertices, not another model's
     else:
         unknown = sorted(set(options) - set(get_method(method).options))
         if unknown:
