@@ -247,21 +247,22 @@ def test_files_are_written_and_read_back(editor, spot):
 def test_global_bind_runs_in_a_worker_while_editing_goes_on(editor, spot):
     mesh, cage = spot
     before = editor.binding
-    future = editor.rebind("harmonic", edge_length_fac=0.2)
+    future = editor.rebind("harmonic", edge_length_fac=0.1)
     edited = np.asarray(cage.vertices) * 1.02
-    editor.set_cage(edited)  # the view stays usable: posed with the previous binding meanwhile
-    if not future.done():
-        assert editor.binding is before and editor._gui_bind_progress.visible
-    binding = future.result(timeout=600)
-    assert editor.binding is binding and binding.method == "harmonic" and editor.last_error is None
-    np.testing.assert_allclose(
-        editor.deformed_model, np.asarray(binding.deform(edited)), atol=1e-12 * cage.diagonal()
-    )
-    np.testing.assert_allclose(
-        np.asarray(binding.deform(cage.vertices)), mesh.vertices, atol=1e-6 * cage.diagonal()
-    )
-    editor.rebind("mvc").result(timeout=600)
-    editor.reset()
+    try:
+        editor.set_cage(edited)  # the view stays usable: posed with the previous binding meanwhile
+        if not future.done():
+            assert editor.binding is before and editor._gui_bind_progress.visible
+        binding = future.result(timeout=600)
+        assert editor.binding is binding and binding.method == "harmonic" and editor.last_error is None
+        expected = np.asarray(binding.deform(edited))
+        np.testing.assert_allclose(editor.deformed_model, expected, atol=1e-12 * cage.diagonal())
+        rest = np.asarray(binding.deform(cage.vertices))
+        np.testing.assert_allclose(rest, mesh.vertices, atol=1e-6 * cage.diagonal())
+    finally:
+        future.exception(timeout=600)  # finished either way
+        editor.rebind("mvc").result(timeout=600)
+        editor.reset()
 
 
 def test_failed_bind_keeps_the_previous_binding(editor):
