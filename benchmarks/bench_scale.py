@@ -116,7 +116,10 @@ def main() -> None:
     for r in rows:
         r["bind_vs_1"] = r["bind_pts_s"] / ref["bind_pts_s"]
         r["pose_vs_1"] = r["pose_pts_s"] / ref["pose_pts_s"]
-    print(f"MVC on the cube cage, {device_n} points, forced host devices ({'float32' if args.float32 else 'float64'})")
+    print(
+        f"MVC on the cube cage, {device_n} points, forced host devices "
+        f"({'float32' if args.float32 else 'float64'})"
+    )
     print_table(rows, ["platform", "devices", "n", "bind_pts_s", "bind_vs_1", "pose_pts_s", "pose_vs_1",
                        "peak_mb", "weights_mb"])  # fmt: skip
 

@@ -15,8 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._cage import Cage, CageError
 from . import _sharding
+from ._cage import Cage, CageError
 from ._errors import CagejaxError, OptionError
 from ._progress import progress_bar
 from ._registry import Method, get_method

@@ -54,7 +54,11 @@ class _RowWriter:
 
     def write(self, start: int, values) -> None:
         values = np.asarray(values)
-        if self.map is None or start + len(values) > self.map_start + self.block_rows or start < self.map_start:
+        if (
+            self.map is None
+            or start + len(values) > self.map_start + self.block_rows
+            or start < self.map_start
+        ):
             self.close()
             self.map = np.lib.format.open_memmap(self.path, mode="r+")
             self.map_start = start
@@ -83,7 +87,9 @@ class _FolderWriter:
 
             raise BindingError(f"{self.target} exists and is not a binding folder: not overwriting it")
         self.target.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.target.name}.", suffix=".tmp", dir=self.target.parent))
+        self.tmp = Path(
+            tempfile.mkdtemp(prefix=f".{self.target.name}.", suffix=".tmp", dir=self.target.parent)
+        )
         self.arrays: dict[str, dict] = {}
 
     def save(self, name: str, value) -> None:
@@ -101,7 +107,9 @@ class _FolderWriter:
             json.dump(meta, f, indent=1)
         old = None
         if self.target.exists():  # move the old folder aside, then swap (two renames)
-            old = Path(tempfile.mkdtemp(prefix=f".{self.target.name}.", suffix=".old", dir=self.target.parent))
+            old = Path(
+                tempfile.mkdtemp(prefix=f".{self.target.name}.", suffix=".old", dir=self.target.parent)
+            )
             os.replace(self.target, old / "binding")
         os.replace(self.tmp, self.target)
         if old is not None:
@@ -146,7 +154,9 @@ def save_folder(binding, folder: str | os.PathLike, chunk_size: int = 2**16) -> 
             for start in range(0, n, chunk_size):
                 rows.write(start, value[start : start + chunk_size])
             rows.close()
-        return writer.commit(_common_meta(binding.method, binding.options, binding.cage, n, binding.weights.dtype))
+        return writer.commit(
+            _common_meta(binding.method, binding.options, binding.cage, n, binding.weights.dtype)
+        )
     except BaseException:
         writer.abort()
         raise
@@ -155,7 +165,7 @@ def save_folder(binding, folder: str | os.PathLike, chunk_size: int = 2**16) -> 
 def bind_to_folder(method, points, cage, options: dict, folder, *, dtype, chunk_size: int, progress):
     """`bind(..., out=folder)`: bind on the host chunk by chunk into memory-mapped `.npy` files,
     then return the binding mapped from the folder."""
-    from ._binding import _check_points, _hashable, _json_safe, _jitted_compute
+    from ._binding import _check_points, _hashable, _jitted_compute, _json_safe
 
     if isinstance(points, jax.core.Tracer) or any(
         isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(cage)
@@ -273,7 +283,9 @@ def load_folder(folder: str | os.PathLike, cage=None, mmap: bool = False):
     points, weights = read("points"), read("weights")
     n, c = meta["n_points"], meta["n_cage_vertices"]
     if points.shape != (n, 3) or weights.shape != (n, c):
-        raise BindingError(f"{folder}: points {points.shape} and weights {weights.shape} do not fit ({n}, {c})")
+        raise BindingError(
+            f"{folder}: points {points.shape} and weights {weights.shape} do not fit ({n}, {c})"
+        )
     extra = {name[len("extra__") :]: read(name) for name in sorted(arrays) if name.startswith("extra__")}
     keys = _per_point_keys(meta["method"], extra)
     extra = {k: v if k in keys else jnp.asarray(v) for k, v in extra.items()}

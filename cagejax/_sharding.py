@@ -52,7 +52,8 @@ def make_mesh(devices: Any) -> Mesh:
             raise OptionError("devices lists a device more than once")
         return Mesh(np.array(list(devices)), (POINTS,))
     raise OptionError(
-        f"devices must be None, 'all', a non-empty list of jax devices or a jax.sharding.Mesh, got {devices!r}"
+        f"devices must be None, 'all', a non-empty list of jax devices or a jax.sharding.Mesh, "
+        f"got {devices!r}"
     )
 
 
@@ -175,8 +176,8 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
     arrays (weights and extras) as global arrays split by rows, and the placed points.
 
     Each device binds its shard in chunks of `chunk_size` points (one compilation of the method
-    for all chunks, devices and point counts); with `n / devices` a multiple of `chunk_size` the chunks are those of
-    the single-device `bind`, so the results agree bit for bit.
+    for all chunks, devices and point counts); with `n / devices` a multiple of `chunk_size` the
+    chunks are those of the single-device `bind`, so the results agree bit for bit.
     """
     from ._binding import _hashable
 
@@ -224,7 +225,9 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
     for step in range(steps):
         out = chunk_fn(step_points(step), cage_r)
         if buffers is None:  # the output buffers, split like the points, allocated on the devices
-            shapes = tuple(sorted((k, (d * padded, *v.shape[1:]), str(storage(v).dtype)) for k, v in out.items()))
+            shapes = tuple(
+                sorted((k, (d * padded, *v.shape[1:]), str(storage(v).dtype)) for k, v in out.items())
+            )
             buffers = _zeros_fn(mesh, shapes)()
         buffers = write_fn(buffers, out, np.int32(step))
         if bar is not None:

@@ -115,7 +115,9 @@ def main(argv=None) -> list[dict]:
                 out, err = proc.communicate(timeout=args.timeout)
                 if proc.returncode != 0:
                     raise RuntimeError(f"worker failed ({proc.returncode}):\n{err[-3000:]}")
-                results.append(json.loads([ln for ln in out.splitlines() if ln.startswith("RESULT ")][-1][7:]))
+                results.append(
+                    json.loads([ln for ln in out.splitlines() if ln.startswith("RESULT ")][-1][7:])
+                )
         finally:
             for proc in procs:
                 if proc.poll() is None:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import cagejax as cj
+from cagejax import embedding
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,7 +50,11 @@ def test_float32_storage_and_reload(tmp_path, cube, points):
     assert not isinstance(loaded.weights, np.ndarray) and loaded.weights.dtype == np.float32
     np.testing.assert_array_equal(np.asarray(loaded.weights), mapped.weights)
     meta = json.loads((tmp_path / "b" / "binding.json").read_text())
-    assert meta["method"] == "mvc" and meta["n_points"] == 200 and meta["arrays"]["weights"]["dtype"] == "float32"
+    assert (
+        meta["method"] == "mvc"
+        and meta["n_points"] == 200
+        and meta["arrays"]["weights"]["dtype"] == "float32"
+    )
 
 
 def test_save_folder_round_trip(tmp_path, cube, points, deformed):
@@ -119,8 +124,9 @@ def test_wrong_cage_for_folder(tmp_path, cube, points):
 @pytest.mark.slow
 def test_global_method_into_folder(tmp_path, cube, deformed):
     pts = np.random.default_rng(3).uniform(-0.8, 0.8, (50, 3))
-    memory = cj.bind(pts, cube, "harmonic", edge_length_fac=0.2)
-    mapped = cj.bind(pts, cube, "harmonic", edge_length_fac=0.2, out=tmp_path / "h")
+    mesh = embedding.tetrahedralize(cube, edge_length_fac=0.2)  # one mesh for both
+    memory = cj.bind(pts, cube, "harmonic", embedding=mesh)
+    mapped = cj.bind(pts, cube, "harmonic", embedding=mesh, out=tmp_path / "h")
     np.testing.assert_allclose(mapped.weights, np.asarray(memory.weights), atol=1e-12)
     np.testing.assert_allclose(mapped.deform(deformed, chunk_size=16), np.asarray(memory.deform(deformed)),
                                atol=1e-12)  # fmt: skip
@@ -130,6 +136,7 @@ RSS_SCRIPT = """
 import json, resource, sys
 import numpy as np, trimesh
 import cagejax as cj
+from cagejax import embedding
 
 sphere = trimesh.creation.icosphere(subdivisions=2)  # 162 vertices, 320 triangles
 cage = cj.Cage(np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces, np.int32))

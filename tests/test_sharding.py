@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 import cagejax as cj
-from cagejax import shapes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,7 +24,7 @@ import json, sys
 import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_enable_x64", True)
 import cagejax as cj
-from cagejax import shapes
+from cagejax import embedding, shapes
 from jax.sharding import Mesh
 assert len(jax.devices()) == 4, jax.devices()
 cage = shapes.cube()
@@ -33,6 +32,10 @@ diag = float(np.linalg.norm(np.ptp(np.asarray(cage.vertices), axis=0)))
 rng = np.random.default_rng(0)
 deformed = np.asarray(cage.vertices) * 1.1 + 0.05 * rng.normal(size=cage.vertices.shape)
 results = {}
+
+def split_by_rows(x):
+    spec = tuple(x.sharding.spec)
+    return spec[:1] == ("points",) and all(a is None for a in spec[1:])
 
 def rel(a, b):
     return float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) / diag
@@ -43,9 +46,9 @@ def compare(method, n, chunk):
     four = cj.bind(pts, cage, method, chunk_size=chunk, devices="all")
     posed1, posed4 = one.deform(deformed), four.deform(deformed)
     results[method] = {
-        "weights_sharded": four.weights.sharding.spec == jax.sharding.PartitionSpec("points", None),
+        "weights_sharded": split_by_rows(four.weights) and all(split_by_rows(v) for v in four.extra.values()),
         "weights_shards": len(four.weights.addressable_shards),
-        "posed_sharded": posed4.sharding.spec == jax.sharding.PartitionSpec("points", None),
+        "posed_sharded": split_by_rows(posed4),
         "weights_equal": bool(np.array_equal(np.asarray(one.weights), np.asarray(four.weights))),
         "weights_err": rel(one.weights, four.weights),
         "extra_err": max([rel(one.extra[k], four.extra[k]) for k in one.extra] or [0.0]),
@@ -59,7 +62,9 @@ def run_on_4_devices(body: str) -> dict:
     script = PRELUDE + textwrap.dedent(body) + "\nprint('RESULTS', json.dumps(results))\n"
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": str(ROOT)}  # fmt: skip
-    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULTS ")][-1]
     return json.loads(line[len("RESULTS ") :])
@@ -100,7 +105,7 @@ def mvc_run():
 
 
 def check_method(r: dict, bitwise: bool):
-    assert r["weights_sharded"] and r["weights_shards"] == 4 and r["posed_sharded"] and r["extra_keys"]
+    assert r["weights_sharded"] and r["weights_shards"] == 4 and r["posed_sharded"] and r["extra_keys"], r
     if bitwise:
         assert r["weights_equal"]
     assert r["weights_err"] <= 1e-12 and r["extra_err"] <= 1e-12 and r["pose_err"] <= 1e-12
@@ -150,16 +155,17 @@ def test_global_method_solves_once_and_shards_the_weights():
     r = run_on_4_devices(
         """
         pts = rng.uniform(-0.8, 0.8, (64, 3))
-        one = cj.bind(pts, cage, "harmonic", edge_length_fac=0.2)
-        four = cj.bind(pts, cage, "harmonic", edge_length_fac=0.2, devices="all")
+        mesh = embedding.tetrahedralize(cage, edge_length_fac=0.2)  # one mesh for both
+        one = cj.bind(pts, cage, "harmonic", embedding=mesh)
+        four = cj.bind(pts, cage, "harmonic", embedding=mesh, devices="all")
         results["harmonic"] = {
-            "spec": list(four.weights.sharding.spec),
+            "split": split_by_rows(four.weights),
             "err": rel(one.weights, four.weights),
             "pose_err": rel(one.deform(deformed), four.deform(deformed)),
         }
         """
     )
-    assert r["harmonic"]["spec"] == ["points", None]
+    assert r["harmonic"]["split"]
     assert r["harmonic"]["err"] <= 1e-12 and r["harmonic"]["pose_err"] <= 1e-12
 
 
