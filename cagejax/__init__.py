@@ -10,7 +10,11 @@ from . import augment as augment
 from . import cages as cages
 from . import coordinates as coordinates
 from . import fit as fit
+from . import multicage as multicage
+from . import skeleton as skeleton
 from . import viz as viz
+from ._animate import animate as animate
+from ._animate import save_animation as save_animation
 from ._binding import Binding as Binding
 from ._binding import BindingError as BindingError
 from ._binding import bind as bind
@@ -24,6 +28,7 @@ from ._errors import OptionError as OptionError
 from ._errors import SolverError as SolverError
 from ._io import Mesh as Mesh
 from ._io import MeshFormatError as MeshFormatError
+from ._io import OutputPathError as OutputPathError
 from ._io import load_cage as load_cage
 from ._io import load_mesh as load_mesh
 from ._io import save_cage as save_cage
@@ -35,9 +40,11 @@ from ._lbs import stack_transforms as stack_transforms
 from ._lbs import translation_transforms as translation_transforms
 from ._registry import Method as Method
 from ._registry import MethodProperties as MethodProperties
+from ._registry import Option as Option
 from ._registry import get_method as get_method
 from ._registry import methods as methods
 from ._registry import register as register
+from ._view import view as view
 
 try:
     __version__ = version("cagejax")

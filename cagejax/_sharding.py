@@ -21,7 +21,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._errors import OptionError
+from ._errors import OptionError, SolverError
 from ._progress import progress_bar
 
 POINTS = "points"
@@ -329,7 +329,7 @@ def bind_sharded(method, points, cage, options: dict, *, dtype, chunk_size: int,
         out, placed = shard_outputs(out, checked, mesh, ("weights",))
     weights = out.pop("weights")
     if not bool(jax.jit(lambda w: jnp.all(jnp.isfinite(w)))(weights)):
-        raise FloatingPointError(f"method {method.name!r} produced non-finite coordinates")
+        raise SolverError(f"method {method.name!r} produced non-finite coordinates")
     return Binding(
         method=method.name,
         options=tuple(sorted((k, _json_safe(v)) for k, v in options.items())),
