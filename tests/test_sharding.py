@@ -173,7 +173,7 @@ def test_one_device_mesh_is_the_plain_binding(cube):
     rng = np.random.default_rng(1)
     pts = rng.uniform(-0.9, 0.9, (32, 3))
     plain = cj.bind(pts, cube, "mvc", chunk_size=16)
-    mesh = cj.bind(pts, cube, "mvc", chunk_size=16, devices=jax.devices()[:1])
+    mesh = cj.bind(pts, cube, "mvc", chunk_size=16, devices=jax.devices()[:1], progress=True)  # 2 chunks
     np.testing.assert_array_equal(np.asarray(plain.weights), np.asarray(mesh.weights))
     deformed = np.asarray(cube.vertices) * 1.2
     np.testing.assert_array_equal(np.asarray(plain.deform(deformed)), np.asarray(mesh.deform(deformed)))
@@ -185,6 +185,12 @@ def test_float32_storage_on_devices(cube):
     b32 = cj.bind(pts, cube, "mvc", chunk_size=16, dtype="float32", devices="all")
     assert b32.weights.dtype == np.float32
     np.testing.assert_allclose(np.asarray(b32.weights), np.asarray(b64.weights), atol=1e-6)
+    cage32 = cj.Cage(np.asarray(cube.vertices, np.float32), cube.triangles)
+    f32 = cj.bind(pts.astype(np.float32), cage32, "mvc", chunk_size=16, devices="all")
+    assert f32.weights.dtype == np.float32
+    np.testing.assert_allclose(np.asarray(f32.weights), np.asarray(b64.weights), atol=1e-5)
+    posed = f32.deform(np.asarray(cage32.vertices) * 1.5)
+    assert posed.dtype == np.float32 and np.all(np.isfinite(np.asarray(posed)))
 
 
 @pytest.mark.parametrize(
