@@ -16,10 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from . import _sharding
 from ._cage import Cage, CageError, array_fingerprint, float64_fingerprint
 from ._errors import CagejaxError, OptionError, SolverError
 from ._io import atomic_output
-from . import _sharding
 from ._progress import progress_bar
 from ._registry import Method, get_method
 

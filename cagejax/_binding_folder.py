@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import OptionError
+from ._errors import OptionError, SolverError
 from ._progress import progress_bar
 
 META_FILE = "binding.json"
@@ -54,7 +54,11 @@ class _RowWriter:
 
     def write(self, start: int, values) -> None:
         values = np.asarray(values)
-        if self.map is None or start + len(values) > self.map_start + self.block_rows or start < self.map_start:
+        if (
+            self.map is None
+            or start + len(values) > self.map_start + self.block_rows
+            or start < self.map_start
+        ):
             self.close()
             self.map = np.lib.format.open_memmap(self.path, mode="r+")
             self.map_start = start
@@ -83,7 +87,9 @@ class _FolderWriter:
 
             raise BindingError(f"{self.target} exists and is not a binding folder: not overwriting it")
         self.target.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.target.name}.", suffix=".tmp", dir=self.target.parent))
+        self.tmp = Path(
+            tempfile.mkdtemp(prefix=f".{self.target.name}.", suffix=".tmp", dir=self.target.parent)
+        )
         self.arrays: dict[str, dict] = {}
 
     def save(self, name: str, value) -> None:
@@ -101,7 +107,9 @@ class _FolderWriter:
             json.dump(meta, f, indent=1)
         old = None
         if self.target.exists():  # move the old folder aside, then swap (two renames)
-            old = Path(tempfile.mkdtemp(prefix=f".{self.target.name}.", suffix=".old", dir=self.target.parent))
+            old = Path(
+                tempfile.mkdtemp(prefix=f".{self.target.name}.", suffix=".old", dir=self.target.parent)
+            )
             os.replace(self.target, old / "binding")
         os.replace(self.tmp, self.target)
         if old is not None:
@@ -112,11 +120,15 @@ class _FolderWriter:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 
-def _common_meta(method: str, options: tuple, cage, n: int, weights_dtype) -> dict:
+def _common_meta(method: str, options: tuple, cage, points, weights_dtype) -> dict:
+    from ._cage import array_fingerprint
+
+    n = points.shape[0]
     return {
         "method": method,
         "options": dict(options),
         "cage_fingerprint": cage.fingerprint(),
+        "points_fingerprint": array_fingerprint(points),
         "n_points": int(n),
         "n_cage_vertices": int(cage.n_vertices),
         "weights_dtype": str(np.dtype(weights_dtype)),
@@ -146,7 +158,9 @@ def save_folder(binding, folder: str | os.PathLike, chunk_size: int = 2**16) -> 
             for start in range(0, n, chunk_size):
                 rows.write(start, value[start : start + chunk_size])
             rows.close()
-        return writer.commit(_common_meta(binding.method, binding.options, binding.cage, n, binding.weights.dtype))
+        return writer.commit(
+            _common_meta(binding.method, binding.options, binding.cage, binding.points, binding.weights.dtype)
+        )
     except BaseException:
         writer.abort()
         raise
@@ -155,7 +169,7 @@ def save_folder(binding, folder: str | os.PathLike, chunk_size: int = 2**16) -> 
 def bind_to_folder(method, points, cage, options: dict, folder, *, dtype, chunk_size: int, progress):
     """`bind(..., out=folder)`: bind on the host chunk by chunk into memory-mapped `.npy` files,
     then return the binding mapped from the folder."""
-    from ._binding import _check_points, _hashable, _json_safe, _jitted_compute
+    from ._binding import _check_points, _hashable, _jitted_compute, _json_safe
 
     if isinstance(points, jax.core.Tracer) or any(
         isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(cage)
@@ -199,7 +213,7 @@ def bind_to_folder(method, points, cage, options: dict, folder, *, dtype, chunk_
                         rows[name] = writer.rows(name, (n, *v.shape[1:]), storage(v.dtype))
                     values = np.asarray(v[:m])
                     if not np.all(np.isfinite(values)):
-                        raise FloatingPointError(f"method {method.name!r} produced non-finite coordinates")
+                        raise SolverError(f"method {method.name!r} produced non-finite coordinates")
                     rows[name].write(start, values.astype(rows[name].dtype, copy=False))
                 if bar is not None:
                     bar.update(m)
@@ -213,14 +227,14 @@ def bind_to_folder(method, points, cage, options: dict, folder, *, dtype, chunk_
             out = dict(method.compute(jnp.asarray(checked), cage, **options, **extra_args))
             weights = np.asarray(out.pop("weights"))
             if not np.all(np.isfinite(weights)):
-                raise FloatingPointError(f"method {method.name!r} produced non-finite coordinates")
+                raise SolverError(f"method {method.name!r} produced non-finite coordinates")
             weights = weights.astype(storage(weights.dtype), copy=False)
             writer.save("weights", weights)
             for k, v in out.items():
                 v = np.asarray(v)
                 writer.save(f"extra__{k}", v.astype(storage(v.dtype), copy=False))
             weights_dtype = weights.dtype
-        path = writer.commit(_common_meta(method.name, json_options, cage, n, weights_dtype))
+        path = writer.commit(_common_meta(method.name, json_options, cage, checked, weights_dtype))
     except BaseException:
         writer.abort()
         raise
@@ -232,7 +246,7 @@ def load_folder(folder: str | os.PathLike, cage=None, mmap: bool = False):
     per-point arrays stay NumPy memory maps (read only when used); otherwise they are loaded
     into JAX arrays."""
     from ._binding import BINDING_FORMAT, BINDING_FORMAT_VERSION, Binding, BindingError
-    from ._cage import Cage
+    from ._cage import Cage, array_fingerprint
     from ._registry import get_method
 
     folder = Path(folder)
@@ -247,7 +261,13 @@ def load_folder(folder: str | os.PathLike, cage=None, mmap: bool = False):
         raise BindingError(f"{folder}: not a cagejax binding folder")
     if meta.get("version", 0) > BINDING_FORMAT_VERSION:
         raise BindingError(f"{folder}: binding format version {meta['version']} is newer than this cagejax")
-    get_method(meta["method"])
+    for key in ("method", "options", "cage_fingerprint", "points_fingerprint", "n_points", "n_cage_vertices"):
+        if key not in meta:
+            raise BindingError(f"{folder}/{META_FILE}: metadata field {key!r} is missing")
+    try:
+        get_method(meta["method"])
+    except OptionError as err:
+        raise BindingError(f"{folder}: {err}") from None
     arrays = meta.get("arrays", {})
     for name in ("points", "weights", *CAGE_ARRAYS):
         if name not in arrays:
@@ -271,9 +291,13 @@ def load_folder(folder: str | os.PathLike, cage=None, mmap: bool = False):
     if rest.fingerprint() != meta["cage_fingerprint"]:
         raise BindingError(f"{folder}: stored rest cage does not match its fingerprint (corrupt folder)")
     points, weights = read("points"), read("weights")
+    if array_fingerprint(points) != meta.get("points_fingerprint"):
+        raise BindingError(f"{folder}: stored points do not match their fingerprint (corrupt folder)")
     n, c = meta["n_points"], meta["n_cage_vertices"]
     if points.shape != (n, 3) or weights.shape != (n, c):
-        raise BindingError(f"{folder}: points {points.shape} and weights {weights.shape} do not fit ({n}, {c})")
+        raise BindingError(
+            f"{folder}: points {points.shape} and weights {weights.shape} do not fit ({n}, {c})"
+        )
     extra = {name[len("extra__") :]: read(name) for name in sorted(arrays) if name.startswith("extra__")}
     keys = _per_point_keys(meta["method"], extra)
     extra = {k: v if k in keys else jnp.asarray(v) for k, v in extra.items()}
