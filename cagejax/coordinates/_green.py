@@ -14,6 +14,8 @@ appendix; FORMULAS.md §5.1). ``R_v - l_v`` is evaluated without cancellation as
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,18 +76,22 @@ def signed_solid_angle_fraction(e, d):
     return sign * half / (2.0 * np.pi), det
 
 
-def edge_log_terms(e, d, faces: FaceSet):
+def edge_log_terms(e, d, faces: FaceSet, on_edge=None):
     """Per edge ``v``: ``Lambda_v = log((R_v + l_v) / (R_v - l_v))`` (0 where the point is on the
-    closed edge segment, where its factors vanish), ``J_v = e_{v+2} x e_{v+1}`` and ``|J_v|^2``."""
+    closed edge segment, where its factors vanish), ``J_v = e_{v+2} x e_{v+1}`` and ``|J_v|^2``.
+
+    ``on_edge`` (3 masks, see `cage_contact`) marks edges whose segment holds the point within
+    the on-cage tolerance: there ``J_v``, ``|J_v|^2`` and ``Lambda_v`` are set to their exact
+    on-segment values 0 (rounding would leave ``J_v ~ 1e-16`` and ``Lambda_v ~ 70``)."""
     out = []
     for v in range(3):
         a, b = e[(v + 1) % 3], e[(v + 2) % 3]
         da, db = d[(v + 1) % 3], d[(v + 2) % 3]
         jv = vcross(b, a)
+        if on_edge is not None:
+            jv = tuple(jnp.where(on_edge[v], 0.0, c) for c in jv)
         jj = vdot(jv, jv)
-        ab = vdot(a, b)
-        dd = da * db
-        q = jnp.where(ab < 0, safe_div(jj, dd - ab), dd + ab)  # = d_a d_b + a . b >= 0
+        q = edge_q(a, b, da, db, None if on_edge is None else on_edge[v])
         r_plus = da + db + faces.edge_len[v]
         ok = q > 0
         lam = jnp.where(ok, jnp.log(jnp.where(ok, r_plus * r_plus / (2.0 * jnp.where(ok, q, 1.0)), 1.0)), 0.0)
@@ -93,23 +99,84 @@ def edge_log_terms(e, d, faces: FaceSet):
     return out
 
 
-def green_face_terms(e, faces: FaceSet, sigma_override=None):
+def edge_q(a, b, da, db, on_edge=None):
+    """``q = |a| |b| + a . b >= 0`` for the offsets ``a, b`` to the ends of an edge, without
+    cancellation (``|a x b|^2 / (|a| |b| - a . b)`` where ``a . b < 0``): 0 on the closed segment
+    (exactly 0 where ``on_edge``)."""
+    jv = vcross(b, a)
+    ab = vdot(a, b)
+    dd = da * db
+    q = jnp.where(ab < 0, safe_div(vdot(jv, jv), dd - ab), dd + ab)
+    return q if on_edge is None else jnp.where(on_edge, 0.0, q)
+
+
+def green_face_terms(e, faces: FaceSet, sigma_override=None, contact=None):
     """Urago closed form for each triangle: ``(sigma, phi_v (3), psi, h, lam, J, |J|^2, d)``.
 
     ``e`` are the corner offsets ``t_v - x`` (SoA). ``sigma_override`` replaces the solid angle
-    fraction (used for points on the cage)."""
+    fraction (used for points on the cage). ``contact`` (`cage_contact`) sets the terms that are
+    singular or 0/0 for a point on a face, an edge or a vertex to their exact values there
+    (``h = 0`` on the face, ``J = Lambda = 0`` on the edge, ``e = 0`` at the vertex)."""
+    if contact is not None:
+        e = snap_offsets(e, contact)
     d = [safe_sqrt(vdot(ev, ev)) for ev in e]
     sigma, det = signed_solid_angle_fraction(e, d)
     if sigma_override is not None:
         sigma = sigma_override
     n = faces.normal
     h = vdot(n, e[0])
-    logs = edge_log_terms(e, d, faces)
+    if contact is not None:
+        h = jnp.where(contact.face, 0.0, h)
+    logs = edge_log_terms(e, d, faces, None if contact is None else contact.edge)
     coef = [lam / (_FOUR_PI * faces.edge_len[v]) for v, (lam, _, _) in enumerate(logs)]
     p = tuple(-sigma * n[j] + sum(coef[v] * faces.n_cross_edge[v][j] for v in range(3)) for j in range(3))
     phi = [vdot(p, logs[v][1]) / faces.area2 for v in range(3)]
     psi = -sigma * h - sum(coef[v] * vdot(logs[v][1], n) for v in range(3))
     return sigma, phi, psi, h, logs, d, det
+
+
+class Contact(NamedTuple):
+    """Where a point touches each triangle, within the on-cage tolerance (`cage_contact`)."""
+
+    face: Array  # (t,): the closed triangle holds the point
+    edge: tuple  # 3 x (t,): edge v (from t_{v+1} to t_{v+2}) holds the point
+    vertex: tuple  # 3 x (t,): the point is at corner v
+    bary: tuple  # 3 x (t,): barycentric coordinates of the point's projection on the plane
+
+    @property
+    def any(self) -> Array:
+        return jnp.any(self.face)
+
+
+def cage_contact(e, faces: FaceSet, diag, rel_eps) -> Contact:
+    """Faces, edges and corners within ``rel_eps * diag`` of the point (``e = t_v - x``, SoA)."""
+    tol_sq = (rel_eps * diag) ** 2
+    vertex = tuple(vdot(ev, ev) <= tol_sq for ev in e)
+    edge = []
+    for v in range(3):
+        a = e[(v + 1) % 3]
+        dvec = tuple(-c for c in faces.edge[v])  # t_{v+2} - t_{v+1}
+        s = jnp.clip(-vdot(a, dvec) / faces.edge_len[v] ** 2, 0.0, 1.0)
+        w = tuple(a[j] + s * dvec[j] for j in range(3))
+        edge.append(vdot(w, w) <= tol_sq)
+    edge = tuple(edge)
+    h = vdot(faces.normal, e[0])
+    on_face, bary = _on_cage_mask(e, faces, h, diag, rel_eps)
+    on_face = on_face | edge[0] | edge[1] | edge[2]
+    return Contact(on_face, edge, vertex, tuple(bary))
+
+
+def snap_offsets(e, contact: Contact):
+    """Corner offsets with those of corners at the point set to exactly 0."""
+    return tuple(tuple(jnp.where(contact.vertex[k], 0.0, c) for c in e[k]) for k in range(3))
+
+
+def contact_hats(contact: Contact, incidence) -> Array:
+    """Hat functions ``Gamma_i`` of the cage at a point on it: the barycentric coordinates in the
+    triangles holding it, averaged over them (they agree up to the tolerance), ``(c,)``."""
+    w = contact.face.astype(incidence.dtype)
+    bary = jnp.concatenate([b * w for b in contact.bary]) @ incidence
+    return safe_div(bary, jnp.sum(w))
 
 
 def _on_cage_mask(e, faces: FaceSet, h, diag, rel_eps):
@@ -121,18 +188,19 @@ def _on_cage_mask(e, faces: FaceSet, h, diag, rel_eps):
     return inside & (jnp.abs(h) <= rel_eps * diag), bary
 
 
-def boundary_sigma(e, faces: FaceSet, diag, rel_eps):
+def boundary_sigma(e, faces: FaceSet, diag, rel_eps, on=None):
     """Solid angle fractions with the interior limit on the cage.
 
     Faces containing ``x`` contribute ``sigma_t * Gamma_i(x)`` to ``phi`` (all with the same hat
     values) and nothing to ``psi`` (``h = 0``), so only their sum matters: it is set to the
     deficit ``1 - sum_{other faces} sigma`` (the limit from inside), shared equally.
-    Returns ``(sigma, on_mask)``.
+    ``on`` (default `_on_cage_mask`) marks the faces containing ``x``. Returns ``(sigma, on)``.
     """
     d = [safe_sqrt(vdot(ev, ev)) for ev in e]
     sigma, _ = signed_solid_angle_fraction(e, d)
-    h = vdot(faces.normal, e[0])
-    on, _ = _on_cage_mask(e, faces, h, diag, rel_eps)
+    if on is None:
+        h = vdot(faces.normal, e[0])
+        on, _ = _on_cage_mask(e, faces, h, diag, rel_eps)
     others = jnp.sum(jnp.where(on, 0.0, sigma))
     count = jnp.sum(on.astype(sigma.dtype))
     share = safe_div(1.0 - others, count)
@@ -155,15 +223,16 @@ def _triangle_distance_sq(e, faces: FaceSet, h, bary):
 
 def _green_point(x, faces: FaceSet, incidence, triangles, n_vertices, diag, rel_eps, exterior):
     e = tuple(vsub(p, x) for p in faces.corners)
-    sigma, _ = boundary_sigma(e, faces, diag, rel_eps)
-    _, phi_t, psi, h, _, _, _ = green_face_terms(e, faces, sigma_override=sigma)
+    contact = cage_contact(e, faces, diag, rel_eps)
+    sigma, _ = boundary_sigma(e, faces, diag, rel_eps, on=contact.face)
+    _, phi_t, psi, h, _, _, _ = green_face_terms(e, faces, sigma_override=sigma, contact=contact)
     phi = jnp.concatenate(phi_t) @ incidence
     if not exterior:
         return phi, psi
     # exterior extension (Lipman et al. 2008): outside, sum phi = 0 and the raw coordinates
     # reproduce 0; adding the prism coordinates (alpha_abc, alpha_4) of an exit face k with
     # x = sum alpha_abc v_abc + alpha_4 n_k restores x and is continuous across face k
-    _, bary = _on_cage_mask(e, faces, h, diag, rel_eps)
+    bary = contact.bary
     alpha4 = -h
     dist_sq = _triangle_distance_sq(e, faces, h, bary)
     # exit face: the nearest face seen from its outer side (= the face whose prism holds x with

@@ -36,7 +36,16 @@ from .._numerics import (
     vsub,
 )
 from .._registry import Method, MethodProperties, register
-from ._green import boundary_sigma, face_set, green_face_terms, lipman_stretch, unit_normals
+from ._green import (
+    cage_contact,
+    contact_hats,
+    edge_q,
+    face_set,
+    green_face_terms,
+    lipman_stretch,
+    snap_offsets,
+    unit_normals,
+)
 
 _FOUR_PI = 4.0 * np.pi
 
@@ -53,16 +62,6 @@ def _inv(x):
     return safe_div(jnp.ones_like(x), x)
 
 
-def _edge_q(e, d, v):
-    """``q_v = |e_{v+1}| |e_{v+2}| + e_{v+1} . e_{v+2} >= 0`` without cancellation (as in
-    `edge_log_terms`): 0 on the closed edge segment."""
-    a, b = e[(v + 1) % 3], e[(v + 2) % 3]
-    ab = vdot(a, b)
-    dd = d[(v + 1) % 3] * d[(v + 2) % 3]
-    jv = vcross(b, a)
-    return jnp.where(ab < 0, safe_div(vdot(jv, jv), dd - ab), dd + ab)
-
-
 def _scale(c, v):
     return tuple(c * x for x in v)
 
@@ -71,7 +70,7 @@ def _vadd(*vs):
     return tuple(sum(v[j] for v in vs) for j in range(3))
 
 
-def _face_derivatives(y, faces, g):
+def _face_derivatives(y, faces, g, contact=None):
     """Closed-form first and second derivatives of ``psibar_t`` and ``psi_t^k`` at ``y``.
 
     Returns SoA values ``(grads, factors, (phi_t, psi, h))`` (raw solid angle, no on-cage
@@ -98,14 +97,19 @@ def _face_derivatives(y, faces, g):
     (``a, b`` the offsets to the two ends of edge ``e``, ``J_e = b x a``, ``P``, ``C_e`` the
     Green-coordinate terms of §5.1, ``grad C_e = grad Lambda_e / (4 pi l_e)``). Every reciprocal
     is guarded (0 where it is singular, as the log term is on its edge segment), so points on
-    faces, on the lines of the edges and on vertices give finite values and gradients.
+    faces, on the lines of the edges and on vertices give finite values and gradients;
+    ``contact`` (`cage_contact`) makes the on-face, on-edge and on-vertex terms exact there.
     """
     e = tuple(vsub(p, y) for p in faces.corners)
-    sigma, phi_t, psi, h, logs, d, _ = green_face_terms(e, faces)
+    sigma, phi_t, psi, h, logs, d, _ = green_face_terms(e, faces, contact=contact)
+    if contact is not None:
+        e = snap_offsets(e, contact)
+    on_edge = (None,) * 3 if contact is None else contact.edge
     lam = [lg[0] for lg in logs]
     jj = [lg[2] for lg in logs]  # |J_e|^2 = l_e^2 |a^perp|^2
     inv_d = [_inv(dv) for dv in d]
-    inv_q = [_inv(_edge_q(e, d, v)) for v in range(3)]
+    inv_q = [_inv(edge_q(e[(v + 1) % 3], e[(v + 2) % 3], d[(v + 1) % 3], d[(v + 2) % 3], on_edge[v]))
+             for v in range(3)]  # fmt: skip
     n = faces.normal
     w = (0.0, 0.0, 0.0)  # sum_e m_e int_e r
     grad_e_int = []  # grad int_e r, per edge
@@ -132,7 +136,7 @@ def _face_derivatives(y, faces, g):
         grad_dr = tuple(a[j] * inv_d[ia] - b[j] * inv_d[ib] for j in range(3))
         grad_c.append(_scale(inv_q[v] / _FOUR_PI, unit_sum))
         bs = (r0 + r1) * inv_d[ia] * inv_d[ib] * inv_q[v] / _FOUR_PI
-        grad_sigma = _vadd(grad_sigma, _scale(-bs, vcross(b, a)))
+        grad_sigma = _vadd(grad_sigma, _scale(-bs, logs[v][1]))
         m_lam = _vadd(m_lam, _scale(lam[v], m))
         ints = {ia: (s1 * lam[v] - dr) / ll, ib: (dr - s0 * lam[v]) / ll}
         grad_ints = {
@@ -150,7 +154,7 @@ def _face_derivatives(y, faces, g):
     grad_phi = []
     for k in range(3):
         grads.append(tuple(phi_t[k] * n[j] + psi * g[k][j] - edge_k[k][j] / _FOUR_PI for j in range(3)))
-        jk = vcross(e[(k + 2) % 3], e[(k + 1) % 3])
+        jk = logs[k][1]
         pxd = vcross(p, faces.edge[k])
         nj = vdot(n, jk)
         cj = [vdot(faces.n_cross_edge[v], jk) for v in range(3)]
@@ -200,11 +204,15 @@ def _hessians(y, faces, g):
 
 
 def _sc_point(x, faces, g, incidence, diag, rel_eps, nu):
-    grads, factors, (_, psi_raw, h) = _face_derivatives(x, faces, g)
-    hess = _hessian_entries(factors, psi_raw, h, faces, g)
+    """``(phi, T, K)`` at one point. On the cage (within ``rel_eps * diag``) the limit from inside:
+    the singular terms take their exact on-face / on-edge / on-vertex values (`cage_contact`),
+    which leaves the double-layer part of ``T`` off by its jump ``(I - C(x)) Gamma_i(x)`` with a
+    free term ``C(x)`` that is a full matrix at edges and corners (FORMULAS.md §7.1). The
+    interior limit has ``sum_i T_i = I``, so the jump is ``(I - sum_j T_j) Gamma_i(x)``."""
     e = tuple(vsub(p, x) for p in faces.corners)
-    sigma, _ = boundary_sigma(e, faces, diag, rel_eps)
-    _, phi_t, psi, _, _, _, _ = green_face_terms(e, faces, sigma_override=sigma)
+    contact = cage_contact(e, faces, diag, rel_eps)
+    grads, factors, (phi_t, psi, h) = _face_derivatives(x, faces, g, contact)
+    hess = _hessian_entries(factors, psi, h, faces, g)
     n = faces.normal
     c1 = (1.0 - 2.0 * nu) / (2.0 * (1.0 - nu))
     c2 = 1.0 / (2.0 * (1.0 - nu))
@@ -219,8 +227,12 @@ def _sc_point(x, faces, g, incidence, diag, rel_eps, nu):
         ])  # fmt: skip
     k_mat = jnp.stack(k_comp, axis=-1).reshape(-1, 3, 3)
     blocks = jnp.stack([jnp.concatenate([t_comp[k][c] for k in range(3)]) for c in range(9)])  # (9, 3t)
-    t_vertex = (blocks @ incidence).T.reshape(-1, 3, 3)
-    phi = jnp.concatenate(phi_t) @ incidence
+    t_flat = blocks @ incidence  # (9, c)
+    jump = jnp.eye(3, dtype=t_flat.dtype).reshape(9) - jnp.sum(t_flat, axis=1)
+    hats = contact_hats(contact, incidence)
+    t_flat = t_flat + jnp.where(contact.any, jump[:, None] * hats[None, :], 0.0)
+    t_vertex = t_flat.T.reshape(-1, 3, 3)
+    phi = (t_flat[0] + t_flat[4] + t_flat[8]) / 3.0  # tr(T_i) / 3: the Green coordinates
     return phi, t_vertex, k_mat
 
 
