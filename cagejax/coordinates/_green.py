@@ -116,13 +116,17 @@ def green_face_terms(e, faces: FaceSet, sigma_override=None, contact=None):
     ``e`` are the corner offsets ``t_v - x`` (SoA). ``sigma_override`` replaces the solid angle
     fraction (used for points on the cage). ``contact`` (`cage_contact`) sets the terms that are
     singular or 0/0 for a point on a face, an edge or a vertex to their exact values there
-    (``h = 0`` on the face, ``J = Lambda = 0`` on the edge, ``e = 0`` at the vertex)."""
+    (``h = 0`` on the face, ``J = Lambda = 0`` on the edge, ``e = 0`` at the vertex); without
+    ``sigma_override``, ``sigma`` is then 0 on the faces holding the point (where the solid angle
+    is 0/0 on the face's boundary and rounds differently in differently fused copies)."""
     if contact is not None:
         e = snap_offsets(e, contact)
     d = [safe_sqrt(vdot(ev, ev)) for ev in e]
     sigma, det = signed_solid_angle_fraction(e, d)
     if sigma_override is not None:
         sigma = sigma_override
+    elif contact is not None:  # 0/0 on a face's own boundary: any consistent value, here 0
+        sigma = jnp.where(contact.face, 0.0, sigma)
     n = faces.normal
     h = vdot(n, e[0])
     if contact is not None:
