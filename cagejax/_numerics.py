@@ -140,3 +140,23 @@ def safe_sqrt(sq: Array) -> Array:
     """``sqrt`` of a non-negative array with zero (not infinite) derivative at 0."""
     positive = sq > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def is_traced(*arrays) -> bool:
+    """Whether any argument is a JAX tracer (inside `jit`/`grad`/`vmap`): host-side checks,
+    which need concrete values, are skipped then."""
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(arrays))
+
+
+def static_float(value) -> float | None:
+    """An optional float option as a hashable static argument of a jitted function."""
+    return None if value is None else float(value)
+
+
+def static_int(value) -> int | None:
+    """An optional integer option (e.g. a batch size) as a static argument; rejects non-integers."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or int(value) != value:
+        raise ValueError(f"expected an integer, got {value!r}")
+    return int(value)

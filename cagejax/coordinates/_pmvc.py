@@ -12,17 +12,67 @@ all triangles (Moller-Trumbore) in blocks of directions (memory bounded).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
-from .._numerics import default_rel_eps, floating_dtype, plane_rel_eps, safe_div, vcross, vdot, vsub
+from .._errors import CagejaxError
+from .._numerics import (
+    default_rel_eps,
+    floating_dtype,
+    is_traced,
+    plane_rel_eps,
+    safe_div,
+    vcross,
+    vdot,
+    vsub,
+)
 from .._registry import Method, MethodProperties, register
 from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame
 
 DEFAULT_DIRECTIONS = 6 * 24 * 24
+
+
+class PointsOutsideCageError(CagejaxError):
+    """Query points outside the cage, given to a method defined only inside it (PMVC)."""
+
+
+def points_outside(points, vertices, triangles, rel_eps: float) -> np.ndarray:
+    """Indices of the points outside the closed triangle cage: generalized winding number below
+    1/2 (libigl) and further than ``rel_eps`` times the bounding-box diagonal from the surface
+    (points on the cage, within that tolerance, count as inside). Host-side, NumPy in and out."""
+    import igl
+
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(triangles, dtype=np.int64)
+    if len(p) == 0:
+        return np.zeros((0,), dtype=np.int64)
+    candidates = np.flatnonzero(igl.winding_number(v, f, p) < 0.5)
+    if len(candidates) == 0:
+        return candidates
+    sq_dist, _, _ = igl.point_mesh_squared_distance(p[candidates], v, f)
+    diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    return candidates[np.sqrt(sq_dist) > rel_eps * diag]
+
+
+def check_inside(points, vertices, triangles, eps: float | None, method: str = "pmvc") -> None:
+    """Raise `PointsOutsideCageError` naming the points outside the cage (see `points_outside`)."""
+    p = np.asarray(points)
+    dtype = floating_dtype(p, np.asarray(vertices))
+    rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
+    bad = points_outside(p, vertices, triangles, rel_eps)
+    if len(bad):
+        shown = ", ".join(str(int(i)) for i in bad[:10]) + (", ..." if len(bad) > 10 else "")
+        raise PointsOutsideCageError(
+            f"{len(bad)} of {len(p)} points are outside the cage (points {shown}; first at "
+            f"{np.asarray(p[bad[0]], dtype=np.float64).tolist()}); {method} is defined only inside "
+            "it (rays from outside miss the cage): use mvc, sbc or qmvc for exterior points"
+        )
 _PAIRS_PER_BLOCK = 2**14  # direction-triangle pairs evaluated at once per point
 
 
@@ -116,28 +166,40 @@ def pmvc(
 
     **Arguments:**
 
-    - `points`: `(n, 3)` query points inside the cage (outside, rays that miss the cage are
-      lost and linear precision does not hold).
+    - `points`: `(n, 3)` query points inside the cage or on it. Points outside raise
+      `PointsOutsideCageError` naming them (checked on the host when the inputs are concrete;
+      under an outer `jax.jit` the check cannot run and exterior points get all-zero weights).
     - `cage_vertices`: `(c, 3)` cage vertex positions.
     - `triangles`: `(t, 3)` outward triangles.
     - `n_directions`: the accuracy/speed knob: rounded to a cube map with `6 r^2` directions,
       `r = round(sqrt(n_directions / 6))`. Cost and discretization error: `O(r^2 t)` per point,
       error `O(1/r)` near visibility events and faster for fully visible regions.
-    - `eps`: snapping tolerance relative to the bounding-box diagonal (vertices, faces).
+    - `eps`: snapping tolerance relative to the bounding-box diagonal (vertices, faces), also
+      the tolerance of the inside check.
     - `batch_size`: points evaluated at once.
 
     **Returns:** `(n, c)` non-negative weights; rows sum to 1 and reproduce interior points to
     round-off. Only C0 in the points (visibility events); with a discrete direction set the
-    weights jump slightly where a ray crosses a silhouette. Jit-able, vmap-able; gradients are
-    finite (those of the discretized integral, constant visibility).
+    weights jump slightly where a ray crosses a silhouette. Compiled on first call (jitted with
+    the options static), vmap-able; gradients are finite (those of the discretized integral,
+    constant visibility).
     """
+    if int(n_directions) < 6:
+        raise ValueError(f"n_directions must be at least 6, got {n_directions}")
+    if not is_traced(points, cage_vertices, triangles):
+        check_inside(points, cage_vertices, triangles, eps)
+    return _pmvc(points, cage_vertices, triangles, n_directions=int(n_directions),
+                 eps=None if eps is None else float(eps),
+                 batch_size=None if batch_size is None else int(batch_size))  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("n_directions", "eps", "batch_size"))
+def _pmvc(points, cage_vertices, triangles, *, n_directions: int, eps: float | None, batch_size: int | None):
     points = jnp.asarray(points)
     cage_vertices = jnp.asarray(cage_vertices)
     dtype = floating_dtype(points, cage_vertices)
     points = points.astype(dtype)
     tris = TriangleSet(cage_vertices.astype(dtype), jnp.asarray(triangles, dtype=jnp.int32))
-    if int(n_directions) < 6:
-        raise ValueError(f"n_directions must be at least 6, got {n_directions}")
     dirs, omega = cube_map_directions(_resolution(n_directions))
     t = tris.triangles.shape[0]
     block = max(1, min(len(dirs), _PAIRS_PER_BLOCK // max(t, 1)))
@@ -163,6 +225,10 @@ def _compute(points, cage, *, n_directions=DEFAULT_DIRECTIONS, eps=None, batch_s
     return {"weights": weights}
 
 
+def _validate(points, cage, *, eps=None, **_):
+    check_inside(points, cage.vertices, cage.all_triangles, eps)
+
+
 register(
     Method(
         name="pmvc",
@@ -180,5 +246,6 @@ register(
         ),
         compute=_compute,
         options={"n_directions": DEFAULT_DIRECTIONS, "eps": None, "batch_size": None},
+        validate=_validate,
     )
 )
