@@ -239,3 +239,69 @@ def test_no_recompilation_for_cages_of_the_same_size():
     for scale in (1.0, 1.5, 2.0):
         cj.bind(x * scale, _L.with_vertices(np.asarray(_L.vertices) * scale))
     assert compiled._cache_size() - before <= 1
+
+
+def _integral_mvc(x, v, tris, n=10):
+    """MVC from its integral form ``w_k = h int_t b_k / |xi - x|^4 dA`` (Floater et al. 2005),
+    by collapsed Gauss quadrature: an independent reference for points far from every face
+    (smooth integrand, no cancellation within a face)."""
+    g, gw = np.polynomial.legendre.leggauss(n)
+    g, gw = 0.5 * (g + 1), 0.5 * gw
+    a, b = np.meshgrid(g, g, indexing="ij")
+    b = b * (1 - a)
+    weight = (np.outer(gw, gw) * (1 - a)).reshape(-1)
+    bary = np.stack([1 - a - b, a, b], -1).reshape(-1, 3)
+    w = np.zeros(len(v))
+    for t in tris:
+        p = v[t]
+        r = bary @ p - x
+        h2a = (p[0] - x) @ np.cross(p[1] - p[0], p[2] - p[0])
+        density = h2a * weight / np.sum(r * r, axis=1) ** 2
+        np.add.at(w, t, bary.T @ density)
+    return w / w.sum()
+
+
+@pytest.mark.parametrize("distance", [1e2, 1e3, 1e4, 1e5, 1e6])
+def test_far_points_keep_relative_accuracy(distance, spot):
+    """Points 1e2..1e6 diagonals away: reproduction relative to the distance, and the weights
+    against the integral form (issue: 9e-6 at 1e3, 1.2e-2 at 1e4, 0.33 at 1e5 before). The
+    floor is float64 rounding of the per-triangle terms, amplified by the cancellation between
+    the front and back of the cage (about distance / diagonal): measured 1.6e-9 at 1e6."""
+    cage = spot[1]
+    v, t = np.asarray(cage.vertices), np.asarray(cage.triangles)
+    diag = np.linalg.norm(v.max(0) - v.min(0))
+    dirs = np.random.default_rng(0).normal(size=(4, 3))
+    x = v.mean(0) + distance * diag * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    w = np.asarray(mvc(x, v, t))
+    tol = 1e-9 if distance <= 1e5 else 4e-9
+    assert np.abs(w @ v - x).max() / (distance * diag) < tol
+    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-15 * distance * 10)
+    ref = np.stack([_integral_mvc(p, v, t) for p in x])
+    assert np.abs(w - ref).max() / np.abs(ref).max() < tol
+
+
+def test_small_angle_form_matches_mean_vector_form():
+    """Where both apply (angles below the switch), the small-angle form equals the mean-vector
+    form; continuity across the switch."""
+    from cagejax.coordinates._mvc import SMALL_ANGLE, _mvc_point
+
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    t = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    for dist in (8.0, 12.0, 30.0):  # the largest triangle subtends ~SMALL_ANGLE near 12
+        x = np.array([[dist, 0.4 * dist, -0.3 * dist]])
+        w = np.asarray(mvc(x, v, t))[0]
+        ref = _integral_mvc(x[0], v, t, n=24)
+        np.testing.assert_allclose(w, ref, rtol=1e-11, atol=1e-11 * np.abs(ref).max())
+    assert SMALL_ANGLE <= 0.1 and callable(_mvc_point)
+
+
+def test_far_points_float32_and_gradients(spot):
+    cage = spot[1]
+    v, t = np.asarray(cage.vertices), np.asarray(cage.triangles)
+    diag = np.linalg.norm(v.max(0) - v.min(0))
+    x = v.mean(0) + 1e3 * diag * np.array([[0.6, 0.0, 0.8]])
+    w32 = np.asarray(mvc(jnp.asarray(x, jnp.float32), jnp.asarray(v, jnp.float32), t), np.float64)
+    assert np.all(np.isfinite(w32))
+    assert np.abs(w32 @ v - x).max() / (1e3 * diag) < 1e-4
+    g = jax.grad(lambda p: jnp.sum(mvc(p, v, t) @ v[:, 0] ** 2))(x)
+    assert np.all(np.isfinite(np.asarray(g)))

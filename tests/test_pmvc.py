@@ -82,3 +82,19 @@ def test_gradients(cube):
 def test_errors(cube):
     with pytest.raises(ValueError, match="n_directions"):
         pmvc(np.zeros((1, 3)), cube.vertices, cube.triangles, n_directions=3)
+
+
+def test_refuses_points_outside_the_cage(cube, l_prism):
+    from cagejax.coordinates._pmvc import PointsOutsideCageError
+
+    v, t = np.asarray(cube.vertices), np.asarray(cube.triangles)
+    inside = np.array([[0.1, 0.2, -0.3], [1.0, 0.0, 0.0], [1.0, 1.0, 1.0]])  # inside, on a face, at a vertex
+    outside = np.array([[1.5, 0.0, 0.0], [0.0, 0.0, 1.0 + 1e-9]])
+    with pytest.raises(PointsOutsideCageError, match=r"2 of 5 points are outside the cage \(points 3, 4;"):
+        pmvc(np.concatenate([inside, outside]), v, t, n_directions=6 * 4 * 4)
+    assert issubclass(PointsOutsideCageError, cj.CagejaxError)
+    w = pmvc(inside, v, t, n_directions=6 * 4 * 4)  # on the cage is inside
+    np.testing.assert_allclose(w @ v, inside, atol=1e-12)
+    # bind checks on the host before the jitted compute; in the L's notch is outside
+    with pytest.raises(PointsOutsideCageError, match="points 0"):
+        cj.bind(np.array([[1.5, 1.5, 0.5], [0.5, 0.5, 0.5]]), l_prism, method="pmvc", n_directions=96)

@@ -20,6 +20,8 @@ QGC are Green coordinates.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,6 +35,8 @@ from .._numerics import (
     safe_div,
     safe_sqrt,
     soa,
+    static_float,
+    static_int,
     vcross,
     vdot,
     vsub,
@@ -54,22 +58,20 @@ _PROJECTION_STEPS = 6
 _CLAMP = 0.02  # the projection is kept this far inside the parameter square
 
 
-def _sub_triangles() -> np.ndarray:
-    """72 triangles on the 7 x 7 grid (node ``i * 7 + j`` at ``(u_i, v_j)``), diagonals radiating
-    from the centre node (the projection), counter-clockwise like the quad."""
-    n = 2 * _HALF + 1
-    tris = []
-    for i in range(n - 1):
-        for j in range(n - 1):
-            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
-            if (i < _HALF) == (j < _HALF):
-                tris += [[a, b, c], [a, c, d]]
-            else:
-                tris += [[a, b, d], [b, c, d]]
-    return np.asarray(tris, dtype=np.int32)
+_CELL_MASK = np.equal.outer(np.arange(2 * _HALF) < _HALF, np.arange(2 * _HALF) < _HALF)
 
 
-_SUB = _sub_triangles()
+def _grid_triangles(grid):
+    """The 72 sub-triangles of a ``(..., 7, 7)`` node grid (node ``(i, j)`` at ``(u_i, v_j)``): two
+    per cell, diagonals radiating from the centre node (the projection), counter-clockwise like
+    the quad. Returns two triangle sets (one per half cell), each three corner arrays
+    ``(..., 6, 6)`` built by static slices and selects: no gather or concatenation, which XLA:CPU
+    compiles to scalar loops."""
+    a, b = grid[..., :-1, :-1], grid[..., 1:, :-1]  # (i, j), (i + 1, j)
+    c, d = grid[..., 1:, 1:], grid[..., :-1, 1:]  # (i + 1, j + 1), (i, j + 1)
+    mask = jnp.asarray(_CELL_MASK)
+    # (a, b, c) and (a, c, d) where the mask is set, (a, b, d) and (b, c, d) elsewhere
+    return (a, b, jnp.where(mask, c, d)), (jnp.where(mask, a, b), c, d)
 
 
 def _graded(p):
@@ -112,24 +114,28 @@ def _project(x, qc):
 
 
 def _quad_point(x, qc, dtype):
-    """Riemann-sum QGC terms of every quad: ``(sub-faces, e, phi_qk (q, 4), psi_qk (q, 4))``."""
-    up, vp = _project(x, qc)
-    gu, gv = _graded(up), _graded(vp)  # (q, 7)
-    qc = _column(qc)
-    n = 2 * _HALF + 1
-    uu = jnp.repeat(gu, n, axis=1)  # node i * 7 + j -> u_i
-    vv = jnp.tile(gv, (1, n))  # -> v_j
-    nodes, _ = _bilinear(qc, uu, vv)  # SoA of (q, 49)
-    corners = [tuple(c[:, _SUB[:, m]] for c in nodes) for m in range(3)]  # SoA of (q, 72)
-    sub = FaceSet(*corners)
-    e = tuple(vsub(p, x) for p in sub.corners)
-    su = [uu[:, _SUB[:, m]] for m in range(3)]
-    sv = [vv[:, _SUB[:, m]] for m in range(3)]
-    return sub, e, su, sv
+    """The sub-triangles of every quad's graded grid, as two halves ``(sub-faces, e, u, v)``
+    with arrays ``(q, 6, 6)``: ``e`` the corner offsets, ``u, v`` the corner parameters."""
+    # materialized once: XLA would otherwise fuse (recompute) the projection and the grid into
+    # every consumer of the sub-triangles
+    gu, gv = jax.lax.optimization_barrier(tuple(_graded(p) for p in _project(x, qc)))  # (q, 7)
+    uu = gu[:, :, None] + jnp.zeros_like(gv)[:, None, :]  # (q, 7, 7): u_i at node (i, j)
+    vv = jnp.zeros_like(gu)[:, :, None] + gv[:, None, :]
+    grid = tuple(tuple(c[:, None, None] for c in corner) for corner in qc)
+    nodes, _ = _bilinear(grid, uu, vv)  # SoA of (q, 7, 7)
+    nodes, uu, vv = jax.lax.optimization_barrier((nodes, uu, vv))
+    per_coord = [_grid_triangles(c) for c in nodes]
+    su, sv = _grid_triangles(uu), _grid_triangles(vv)
+    halves = []
+    for h in range(2):
+        sub = FaceSet(*(tuple(per_coord[j][h][m] for j in range(3)) for m in range(3)))
+        e = tuple(vsub(p, x) for p in sub.corners)
+        halves.append((sub, e, list(su[h]), list(sv[h])))
+    return halves
 
 
 def _column(qc):
-    return tuple(tuple(c[:, None] for c in corner) for corner in qc)
+    return tuple(tuple(c[:, None, None] for c in corner) for corner in qc)
 
 
 def _quad_terms(sub, e, su, sv, qc, sigma):
@@ -138,7 +144,7 @@ def _quad_terms(sub, e, su, sv, qc, sigma):
     phi_q = []
     for m in range(3):
         _, b = _bilinear(qc, su[m], sv[m])
-        phi_q.append(jnp.stack([jnp.sum(phi_sub[m] * b[k], axis=1) for k in range(4)], axis=1))
+        phi_q.append(jnp.stack([jnp.sum(phi_sub[m] * b[k], axis=(1, 2)) for k in range(4)], axis=1))
     phi_q = phi_q[0] + phi_q[1] + phi_q[2]
     uc = (su[0] + su[1] + su[2]) / 3.0
     vc = (sv[0] + sv[1] + sv[2]) / 3.0
@@ -147,7 +153,7 @@ def _quad_terms(sub, e, su, sv, qc, sigma):
     nn = vcross(du, dv)
     norm = safe_sqrt(vdot(nn, nn))
     scaled = psi_sub / jnp.where(norm > 0, norm, 1.0)
-    psi_q = jnp.stack([jnp.sum(scaled * b[k], axis=1) for k in range(4)], axis=1)
+    psi_q = jnp.stack([jnp.sum(scaled * b[k], axis=(1, 2)) for k in range(4)], axis=1)
     return phi_q, psi_q
 
 
@@ -168,12 +174,13 @@ def _qgc_point(x, tri_faces, tri_incidence, qc, quad_incidence, constraint, scal
         parts_sigma.append(s_t)
         parts_on.append(on_t)
     if qc is not None:
-        sub, eq, su, sv = _quad_point(x, qc, dtype)
-        d = [safe_sqrt(vdot(ev, ev)) for ev in eq]
-        s_q, _ = signed_solid_angle_fraction(eq, d)
-        on_q, _ = _on_cage_mask(eq, sub, vdot(sub.normal, eq[0]), diag, rel_eps)
-        parts_sigma.append(s_q)
-        parts_on.append(on_q)
+        halves = _quad_point(x, qc, dtype)
+        for sub, eq, _, _ in halves:
+            d = [safe_sqrt(vdot(ev, ev)) for ev in eq]
+            s_q, _ = signed_solid_angle_fraction(eq, d)
+            on_q, _ = _on_cage_mask(eq, sub, vdot(sub.normal, eq[0]), diag, rel_eps)
+            parts_sigma.append(s_q)
+            parts_on.append(on_q)
     # interior limit on the cage (see green.boundary_sigma), over triangles and sub-triangles
     others = sum(jnp.sum(jnp.where(o, 0.0, s)) for s, o in zip(parts_sigma, parts_on, strict=True))
     count = sum(jnp.sum(o.astype(dtype)) for o in parts_on)
@@ -189,7 +196,10 @@ def _qgc_point(x, tri_faces, tri_incidence, qc, quad_incidence, constraint, scal
         phi = phi + jnp.concatenate(phi_t) @ tri_incidence
         i += 1
     if qc is not None:
-        phi_q, psi_q = _quad_terms(sub, eq, su, sv, qc, sig[i])
+        phi_q, psi_q = 0.0, 0.0
+        for (sub, eq, su, sv), sigma in zip(halves, sig[i:], strict=True):
+            phi_h, psi_h = _quad_terms(sub, eq, su, sv, qc, sigma)
+            phi_q, psi_q = phi_q + phi_h, psi_q + psi_h
         phi = phi + phi_q.T.reshape(-1) @ quad_incidence
     # least-norm projection onto {A z = b} in the scaled variables z_hat = z / scales
     z = jnp.concatenate([phi, psi_t, psi_q.reshape(-1)])
@@ -231,8 +241,14 @@ def qgc(
     - `eps`: on-cage tolerance relative to the cage's bounding-box diagonal.
     - `batch_size`: points evaluated at once; memory is `O(batch_size * (t + 72 q))`.
 
-    **Returns:** `(phi (n, c), psi (n, t), psi_quad (n, q, 4))`.
+    **Returns:** `(phi (n, c), psi (n, t), psi_quad (n, q, 4))`. Compiled on first call (jitted,
+    options static).
     """
+    return _qgc(points, cage_vertices, triangles, quads, eps=static_float(eps), batch_size=static_int(batch_size))
+
+
+@functools.partial(jax.jit, static_argnames=("eps", "batch_size"))
+def _qgc(points, cage_vertices, triangles, quads, *, eps: float | None, batch_size: int | None):
     points = jnp.asarray(points)
     cage_vertices = jnp.asarray(cage_vertices)
     dtype = floating_dtype(points, cage_vertices)

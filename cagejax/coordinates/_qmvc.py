@@ -14,6 +14,8 @@ reproduction is exact by construction, whatever the quality of ``lambda``.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
@@ -28,12 +30,14 @@ from .._numerics import (
     safe_div,
     safe_sqrt,
     soa,
+    static_float,
+    static_int,
     vcross,
     vdot,
     vsub,
 )
 from .._registry import Method, MethodProperties, register
-from ._mvc import TriangleSet, face_snapping, triangle_frame
+from ._mvc import TriangleSet, triangle_weights
 
 DEFAULT_SAMPLES = 4  # the reference's "SAMPLING FOR SUBMISSION": 2n+1 = 9 nodes per axis
 
@@ -249,15 +253,7 @@ def _qmvc_point(x, tris: TriangleSet | None, quads: QuadSet | None, n_samples, r
         snapped = jnp.stack([pb[qi] for pb in patch_b]) @ one_hot
         is_snapped = jnp.any(on_patch)
     if tris is not None:
-        e, normals, det = triangle_frame(x, tris)
-        norm_n = [safe_sqrt(vdot(n, n)) for n in normals]
-        theta = [angle_from_sin_cos(norm_n[k], vdot(e[(k + 1) % 3], e[(k + 2) % 3])) for k in range(3)]
-        scale = [safe_div(0.5 * theta[k], norm_n[k]) for k in range(3)]
-        mean_vec = tuple(sum(scale[k] * normals[k][j] for k in range(3)) for j in range(3))
-        on_face, skip, bary = face_snapping(normals, det, tris, rel_eps, plane_eps)
-        special = on_face | skip
-        det_safe = jnp.where(special, 1.0, det)
-        contrib = [jnp.where(special, 0.0, vdot(n, mean_vec) / det_safe) for n in normals]
+        contrib, on_face, bary = triangle_weights(x, tris, rel_eps, plane_eps)
         w = w + jnp.concatenate(contrib) @ tris.incidence
         fi = jnp.argmax(on_face)
         face_bary = jnp.stack([jnp.maximum(b[fi], 0.0) for b in bary])
@@ -307,8 +303,17 @@ def qmvc(
     **Returns:** `(n, c)` weights; rows sum to 1 and reproduce the points exactly, inside and
     outside the cage.
 
-    Pure JAX: jit-able, vmap-able, differentiable in `points` and `cage_vertices`.
+    Compiled on first call (jitted, options static), vmap-able, differentiable in `points` and
+    `cage_vertices`.
     """
+    if int(n_samples) != n_samples or int(n_samples) < 1:
+        raise ValueError(f"n_samples must be a positive integer, got {n_samples}")
+    return _qmvc(points, cage_vertices, triangles, quads, n_samples=int(n_samples), eps=static_float(eps),
+                 batch_size=static_int(batch_size))  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("n_samples", "eps", "batch_size"))
+def _qmvc(points, cage_vertices, triangles, quads, *, n_samples: int, eps: float | None, batch_size: int | None):
     points = jnp.asarray(points)
     cage_vertices = jnp.asarray(cage_vertices)
     dtype = floating_dtype(points, cage_vertices)
@@ -320,8 +325,6 @@ def qmvc(
     quadset = QuadSet(vertices, qd) if qd is not None and qd.shape[0] else None
     if tris is None and quadset is None:
         raise ValueError("qmvc needs at least one triangle or quad")
-    if int(n_samples) < 1:
-        raise ValueError(f"n_samples must be a positive integer, got {n_samples}")
     rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
     plane_eps = plane_rel_eps(dtype)
     diag = bbox_diagonal(vertices)

@@ -15,6 +15,7 @@ the great circles through ``u_i`` and ``u_{i+1}`` (Langer et al. 2006, Sec. 3-4)
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -33,6 +34,8 @@ from .._numerics import (
     safe_div,
     safe_sqrt,
     soa,
+    static_float,
+    static_int,
     vcross,
     vdot,
     vsub,
@@ -242,13 +245,19 @@ def sbc(
 
     **Returns:** `(n, c)` weights; rows sum to 1 and reproduce the points.
 
-    Pure JAX: jit-able, vmap-able, differentiable in `points` and `cage_vertices`.
+    Compiled on first call (jitted, options static), vmap-able, differentiable in `points` and
+    `cage_vertices`.
     """
     faces = pad_faces(faces)
-    points = jnp.asarray(points)
-    cage_vertices = jnp.asarray(cage_vertices)
     if not isinstance(faces, jax.core.Tracer) and not isinstance(cage_vertices, jax.core.Tracer):
         check_faces(np.asarray(cage_vertices, dtype=np.float64), np.asarray(faces), planarity_tol)
+    return _sbc(points, cage_vertices, faces, eps=static_float(eps), batch_size=static_int(batch_size))
+
+
+@functools.partial(jax.jit, static_argnames=("eps", "batch_size"))
+def _sbc(points, cage_vertices, faces, *, eps: float | None, batch_size: int | None):
+    points = jnp.asarray(points)
+    cage_vertices = jnp.asarray(cage_vertices)
     dtype = floating_dtype(points, cage_vertices)
     points = points.astype(dtype)
     polys = PolygonSet(cage_vertices.astype(dtype), jnp.asarray(faces, dtype=jnp.int32))
