@@ -178,10 +178,15 @@ def test_gizmo_rotation_turns_the_selection_about_its_centroid(editor, spot):
     q = np.array([np.cos(0.2), 0.0, np.sin(0.2), 0.0])  # 0.4 rad about y
     shift = np.array([0.0, 0.0, 0.05 * cage.diagonal()])
     client = object()  # events from a browser carry a client; the editor's own moves do not
+    editor.set_color_mode("quality")
     for phase, wxyz, position in (("start", [1.0, 0, 0, 0], center), ("update", q, center + 0.5 * shift),
                                   ("end", q, center + shift)):  # fmt: skip
         target = SimpleNamespace(wxyz=np.asarray(wxyz, float), position=np.asarray(position))
         editor._gizmo_moved(SimpleNamespace(client=client, phase=phase, target=target))
+        if phase == "update":  # the quality view waits for the release
+            assert editor._mesh.visible and not editor._colored.visible
+    assert editor._colored.visible and not editor._mesh.visible
+    editor.set_color_mode("shaded")
     expected = v.copy()
     expected[sel] = (v[sel] - center) @ quaternion_matrix(q).T + center + shift
     np.testing.assert_allclose(editor.deformed_cage, expected, atol=1e-12 * cage.diagonal())

@@ -281,7 +281,13 @@ class Viewer:
                 self._mesh.vertices = self._display
                 self._lines.points = c[self._edge_index]
                 self._points.batched_positions = c
-                if self.color_mode != "shaded":
+                if self.color_mode == "quality" and self._drag_base is not None:
+                    # the quality view (winding numbers, distances, intersections) is too slow
+                    # for every gizmo update: shaded while dragging, recomputed on release
+                    self._mesh.visible = True
+                    if self._colored is not None:
+                        self._colored.visible = False
+                elif self.color_mode != "shaded":
                     self._recolor()
             self._status_edit()
 
