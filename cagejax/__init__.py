@@ -10,7 +10,11 @@ from . import augment as augment
 from . import cages as cages
 from . import coordinates as coordinates
 from . import fit as fit
+from . import multicage as multicage
+from . import skeleton as skeleton
 from . import viz as viz
+from ._animate import animate as animate
+from ._animate import save_animation as save_animation
 from ._binding import Binding as Binding
 from ._binding import BindingError as BindingError
 from ._binding import bind as bind
@@ -40,6 +44,7 @@ from ._registry import Option as Option
 from ._registry import get_method as get_method
 from ._registry import methods as methods
 from ._registry import register as register
+from ._view import view as view
 
 try:
     __version__ = version("cagejax")
