@@ -12,6 +12,11 @@ at start-up) can differ per run:
   (`bind(..., out=...)`, pose from the memory map in chunks);
 - the same on the GPU when JAX finds one.
 
+`bind_peak_mb` is the peak resident memory of the run after binding, `peak_mb` after posing too
+(both include JAX's own start-up, about 350 MB; pages of a mapped weights file read while
+posing count as resident, though the kernel can drop them). Compilation is outside the timings
+(for 1e7 points the per-size steps compile inside, a negligible part).
+
     python benchmarks/bench_scale.py [--smoke] [--float32]
 """
 
@@ -58,15 +63,19 @@ def pose(b):
 
 warm = {**kw, "out": os.path.join(tempfile.mkdtemp(), "w")} if cfg["folder"] else kw
 small = cj.bind(pts[: min(n, cfg["chunk"] * len(devices))], cage, "mvc", **warm)
-jax.block_until_ready(pose(small))  # compile the step and the pose outside the timings
+jax.block_until_ready(pose(small))  # compile the method and the pose outside the timings
+if n <= 10**6:  # and the small per-size steps (buffers, trimming): timings without compilation
+    jax.block_until_ready(cj.bind(pts, cage, "mvc", **warm))
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 t = time.perf_counter(); b = jax.block_until_ready(bind()); t_bind = time.perf_counter() - t
+bind_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 jax.block_until_ready(pose(b))  # the pose of the full size compiles once
 t = time.perf_counter(); jax.block_until_ready(pose(b)); t_pose = time.perf_counter() - t
 print("RESULT", json.dumps({
     "platform": devices[0].platform, "devices": len(devices), "n": n,
     "bind_pts_s": n / t_bind, "pose_pts_s": n / t_pose,
-    "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "start_mb": rss0,
+    "bind_peak_mb": bind_mb, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    "start_mb": rss0,
     "weights_mb": b.weights.nbytes / 2**20,
 }))
 """
@@ -121,7 +130,7 @@ def main() -> None:
         f"({'float32' if args.float32 else 'float64'})"
     )
     print_table(rows, ["platform", "devices", "n", "bind_pts_s", "bind_vs_1", "pose_pts_s", "pose_vs_1",
-                       "peak_mb", "weights_mb"])  # fmt: skip
+                       "bind_peak_mb", "peak_mb", "weights_mb"])  # fmt: skip
 
     targets = [("cpu", False)]
     if not args.no_gpu and gpu_available():
@@ -136,7 +145,8 @@ def main() -> None:
                 r["storage"] = "folder (mmap)" if folder else "memory"
                 rows.append(r)
         print(f"\nMVC on the cube cage, one {name} device, against model size")
-        print_table(rows, ["platform", "n", "storage", "bind_pts_s", "pose_pts_s", "peak_mb", "weights_mb"])
+        print_table(rows, ["platform", "n", "storage", "bind_pts_s", "pose_pts_s", "bind_peak_mb", "peak_mb",
+                           "weights_mb"])  # fmt: skip
 
 
 if __name__ == "__main__":
