@@ -138,7 +138,7 @@ def main() -> None:
     for name, gpu in targets:
         rows = []
         for n in sizes:
-            for folder in (False, True):
+            for folder in (True,) if args.smoke else (False, True):  # smoke: memory is timed above
                 r = run({**base, "n": n, "devices": 1, "folder": folder}, forced_devices=None, gpu=gpu)
                 if r is None:
                     break
