@@ -302,6 +302,14 @@ def test_one_boundary_policy_refuses_off_cage_vertices(method):
         cj.bind(np.zeros((1, 3)), c, method=method, embedding=(V, T))
 
 
+def test_direct_lbc_call_has_the_same_boundary_policy():
+    from cagejax.coordinates import lbc
+
+    c, V, T = _tetgen_like(1e-3)
+    with pytest.raises(emb.EmbeddingError, match=r"12 boundary vertices .*boundary_tol=1e-06"):
+        lbc(np.zeros((1, 3)), c, embedding=(V, T))
+
+
 def test_boundary_tol_snaps_with_a_warning():
     c, V, T = _tetgen_like(1e-3)
     with pytest.warns(RuntimeWarning, match=r"snapped 12 vertices .*largest deviation 0.001 of the diagonal"):

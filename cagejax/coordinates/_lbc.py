@@ -467,6 +467,7 @@ def lbc(
     config: ADMMConfig | None = None,
     linear_solver: str = "auto",
     solve_dtype: str | None = "float32",
+    boundary_tol: float | None = None,
     progress: bool | None = False,
     return_report: bool = False,
 ) -> Float[Array, "n c"] | tuple[Float[Array, "n c"], ADMMReport]:
@@ -491,6 +492,9 @@ def lbc(
       1e-4), `"float64"`, or `None` for the points' dtype. A float32 solve is returned in the
       points' dtype with its rows projected back onto the affine constraints, so partition of
       unity and reproduction hold to the output precision.
+    - `boundary_tol`: how far (relative to the diagonal) the boundary vertices of a given
+      `embedding` may be from the cage; they are snapped onto it (see
+      `cagejax.embedding.conform_embedding`, the policy shared with harmonic and bbw).
     - `progress`: show the ADMM's progress (`None`: on a terminal).
     - `return_report`: also return the `ADMMReport` (of the solve, before that projection).
 
@@ -505,11 +509,8 @@ def lbc(
         raise LBCError(f"config must be an LBCConfig, got {type(config).__name__}")
     if embedding is None:
         tet_vertices, tets = emb.tetrahedralize(cage)
-    else:
-        try:
-            tet_vertices, tets = embedding
-        except (TypeError, ValueError):
-            raise LBCError("embedding must be a (tet_vertices, tets) pair") from None
+    else:  # the boundary policy of every embedding-based method (snapping within boundary_tol)
+        tet_vertices, tets = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol, orient=False)
     tet_vertices = np.asarray(tet_vertices, dtype=np.float64)
     tets = np.asarray(tets)
     bidx, bval = emb.boundary_conditions(tet_vertices, tets, cage)
@@ -544,14 +545,10 @@ def lbc(
 def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1.7, gap_rtol=1e-3,
              box_atol=1e-4, max_iter=10000, check_every=10, linear_solver="auto", solve_dtype="float32",
              boundary_tol=None, progress=False):  # fmt: skip
-    if embedding is not None:
-        from .. import embedding as emb
-
-        embedding = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol, orient=False)
     config = _config_from_options(rho, alpha, gap_rtol, box_atol, max_iter, check_every)
     weights, report = lbc(points, cage, embedding=embedding, scheme=scheme, config=config,
-                          linear_solver=linear_solver, solve_dtype=solve_dtype, progress=progress,
-                          return_report=True)  # fmt: skip
+                          linear_solver=linear_solver, solve_dtype=solve_dtype, boundary_tol=boundary_tol,
+                          progress=progress, return_report=True)  # fmt: skip
     extra: dict[str, Any] = {
         "lbc_iterations": report.iterations,
         "lbc_gap": report.gap,
