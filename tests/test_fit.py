@@ -6,6 +6,8 @@ from jax.test_util import check_grads
 
 import cagejax as cj
 from cagejax import augment, fit, shapes
+from cagejax.fit._losses import _surface_sq
+from cagejax.fit._rest import _rest_loss, _RestData
 
 
 def _fast_methods():
@@ -104,7 +106,7 @@ def test_distances_against_libigl():
     v, f = np.asarray(sphere.vertices), np.asarray(sphere.triangles).astype(np.int64)
     rng = np.random.default_rng(2)
     q = np.concatenate([rng.normal(size=(40, 3)) * 0.9, v[:4], 0.5 * (v[f[:4, 0]] + v[f[:4, 1]])])
-    d = np.asarray(fit._surface_sq(jnp.asarray(q), jnp.asarray(v[f])))
+    d = np.asarray(_surface_sq(jnp.asarray(q), jnp.asarray(v[f])))
     np.testing.assert_allclose(d, igl.point_mesh_squared_distance(q, v, f)[0], atol=1e-13)
     w = np.asarray(fit.winding_number(q[:40], v[f]))
     np.testing.assert_allclose(w, igl.winding_number(v, f, q[:40]), atol=1e-12)
@@ -132,14 +134,14 @@ def test_rest_cage_loss_gradient_through_binding():
     target = points * np.array([1.25, 1.0, 0.9])
     res = fit.fit_rest_cage(points, cage, deformed_cage=deformed, target=target, tightness=0.0, steps=2)
     assert "data" in res.terms
-    data = fit._RestData(
+    data = _RestData(
         method="mvc", options=tuple(sorted(cj.get_method("mvc").options.items())), cage=cage,
         points=jnp.asarray(points), rest=cage.vertices, scale=jnp.asarray(cage.diagonal()),
         volume=jnp.asarray(cage.volume()), gap=jnp.asarray(1.0), topology=fit.CageTopology.of(cage),
         weights={k: jnp.asarray(1.0) for k in ("tightness", "volume", "enclosure", "data", "smoothness",
                                                "edge_length", "rigidity")},
         margin=jnp.asarray(0.01), deformed_cage=jnp.asarray(deformed), target=jnp.asarray(target), symmetry=None)
-    f = jax.jit(lambda u: fit._rest_loss(u, data)[0])
+    f = jax.jit(lambda u: _rest_loss(u, data)[0])
     u0 = 0.01 * np.random.default_rng(4).normal(size=(cage.n_vertices, 3))
     check_grads(f, (u0,), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
 
@@ -159,7 +161,7 @@ def test_errors(setup):
         fit.fit_cage(binding, points[:20], constraints=([0, 1], np.zeros((3, 3))))
     with pytest.raises(ValueError, match="unknown optimizer"):
         fit.fit_cage(binding, points[:20], optimizer="newton")
-    with pytest.raises(TypeError, match="Binding"):
+    with pytest.raises((TypeError, cj.CagejaxError), match="Binding"):
         fit.fit_cage(cage, points[:20])
     with pytest.raises(ValueError, match="both deformed_cage and target"):
         fit.fit_rest_cage(points, cage, target=points)

@@ -1,0 +1,210 @@
+"""The scan solver of `fit_cage`: fit a cage to an unordered point cloud or a scan, from the rest
+cage, under large deformations.
+
+1. **Pre-alignment**: a similarity (or rigid, or translation) transform of the model onto the
+   target by trimmed ICP (Besl & McKay 1992) with Umeyama's closed form (Umeyama 1991, Eq. 40-42).
+   Posing with a similarity-transformed cage moves the model by the same similarity (affine
+   reproduction of barycentric coordinates), so the aligned cage is exact for that part of the
+   motion; it becomes the reference of the cage priors.
+2. **Stages**, coarse to fine: a random subset of the model points (all of them in the last
+   stages) and an as-rigid-as-possible cage prior (Sorkine & Alexa 2007) whose weight decreases
+   stage by stage, ending with free vertices. Within a stage, `iterations` times: match nearest
+   neighbours on the host (a KD-tree over the target built once, one over the posed points, or
+   libigl's AABB tree over the target triangles), then `inner_steps` L-BFGS steps on the loss
+   with those matches fixed (one jitted `lax.scan`; the matched distances are differentiated).
+
+The stiff prior first recovers the large, smooth part of the deformation, where nearest
+neighbours are still far from their true partners and a free descent falls into a wrong local
+minimum; the weaker priors then let the cage fit details; the last, free stage removes the bias
+of the prior. Robust penalties rescale with the residuals at each matching: `robust_scale` is
+`max(floor, factor * median residual)`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .._errors import OptionError
+from .._registry import get_method
+from ._losses import Matches
+from ._neighbours import PointIndex, SurfaceIndex, cloud_normals
+from ._optimize import make_optimizer, optimize
+
+ALIGNMENTS = ("similarity", "rigid", "translation", "none")
+
+
+class ScanSchedule(eqx.Module):
+    """Settings of the scan solver of `fit_cage` (see the module docstring).
+
+    **Fields:**
+
+    - `align`: `"similarity"` (default), `"rigid"`, `"translation"` or `"none"`: the
+      pre-alignment (skipped when `fit_cage` gets `init` or `symmetry`).
+    - `align_iterations`: trimmed-ICP iterations of the pre-alignment; `align_trim`: the
+      fraction of worst matches it ignores.
+    - `rigidity`: the ARAP weight of each stage (added to `fit_cage`'s `rigidity`). Default
+      `(1, 0.1, 0.01, 1e-3, 0)`: from nearly rigid one-rings to free vertices.
+    - `samples`: model points per stage (`None`: all), coarse to fine.
+    - `plane`: weight of a point-to-plane term added to each model-to-target residual of
+      `chamfer` per stage (normals of the target cloud by local PCA, Hoppe et al. 1992): it lets
+      ICP converge along the surface; the last stage should be 0 (the Chamfer distance itself).
+    - `iterations`: nearest-neighbour matchings per stage; `inner_steps`: L-BFGS steps between
+      matchings.
+    - `robust_factor`: robust scale over the median residual; `seed`: of the subsets.
+    """
+
+    align: str = eqx.field(static=True, default="similarity")
+    align_iterations: int = eqx.field(static=True, default=30)
+    align_trim: float = eqx.field(static=True, default=0.1)
+    rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 0.0))
+    samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None))
+    plane: tuple[float, ...] = eqx.field(static=True, default=(10.0, 10.0, 10.0, 1.0, 0.0))
+    iterations: int = eqx.field(static=True, default=6)
+    inner_steps: int = eqx.field(static=True, default=15)
+    robust_factor: float = eqx.field(static=True, default=3.0)
+    seed: int = eqx.field(static=True, default=0)
+
+    def __check_init__(self):
+        if self.align not in ALIGNMENTS:
+            raise OptionError(f"align must be one of {ALIGNMENTS}, got {self.align!r}")
+        if len(self.rigidity) == 0 or not len(self.rigidity) == len(self.samples) == len(self.plane):
+            raise OptionError(f"rigidity, samples and plane give one value per stage: got {len(self.rigidity)}, "
+                              f"{len(self.samples)} and {len(self.plane)}")
+        if any(not np.isfinite(w) or w < 0 for w in self.plane):
+            raise OptionError(f"stage plane weights must be non-negative numbers, got {self.plane}")
+        if any(not np.isfinite(w) or w < 0 for w in self.rigidity):
+            raise OptionError(f"stage rigidity weights must be non-negative numbers, got {self.rigidity}")
+        if any(s is not None and s < 1 for s in self.samples):
+            raise OptionError(f"stage samples must be positive or None (all points), got {self.samples}")
+        for name in ("align_iterations", "iterations", "inner_steps"):
+            if getattr(self, name) < (0 if name == "align_iterations" else 1):
+                raise OptionError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if not 0 <= self.align_trim < 1:
+            raise OptionError(f"align_trim must be a fraction in [0, 1), got {self.align_trim}")
+        if not self.robust_factor > 0:
+            raise OptionError(f"robust_factor must be positive, got {self.robust_factor}")
+
+
+def similarity_transform(a: np.ndarray, b: np.ndarray, kind: str = "similarity"):
+    """`(s, R, t)` minimizing `sum_i |s R a_i + t - b_i|^2` (Umeyama 1991, Eq. 40-42), reflections
+    excluded; `kind="rigid"` fixes `s = 1`, `"translation"` also `R = I`."""
+    ma, mb = a.mean(axis=0), b.mean(axis=0)
+    if kind == "translation":
+        return 1.0, np.eye(3), mb - ma
+    da, db = a - ma, b - mb
+    u, sig, vt = np.linalg.svd(db.T @ da / len(a))
+    d = np.ones(3)
+    d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rot = (u * d) @ vt
+    var = np.mean(np.sum(da * da, axis=1))
+    s = float(np.sum(sig * d) / var) if kind == "similarity" and var > 0 else 1.0
+    return s, rot, mb - s * rot @ ma
+
+
+def align_to_scan(points: np.ndarray, target: np.ndarray, *, kind: str = "similarity", iterations: int = 30,
+                  trim: float = 0.1, one_sided: bool = False):
+    """Trimmed ICP (Besl & McKay 1992; Chetverikov et al. 2002): the transform `(s, R, t)` of
+    `points` onto the unordered `target`, with matches both ways (target to points only when
+    `one_sided`) and the worst `trim` fraction of each set of matches ignored."""
+    s, rot, t = 1.0, np.eye(3), np.zeros(3)
+    tree = cKDTree(target)
+    for _ in range(iterations):
+        moved = s * points @ rot.T + t
+        src, dst = [], []
+        d, j = cKDTree(moved).query(target, workers=1)
+        keep = d <= np.quantile(d, 1.0 - trim)
+        src.append(points[j[keep]])
+        dst.append(target[keep])
+        if not one_sided:
+            d, j = tree.query(moved, workers=1)
+            keep = d <= np.quantile(d, 1.0 - trim)
+            src.append(points[keep])
+            dst.append(target[j[keep]])
+        s, rot, t = similarity_transform(np.concatenate(src), np.concatenate(dst), kind)
+    return s, rot, t
+
+
+@eqx.filter_jit
+def _deform(binding, x):
+    return binding.deform(x)
+
+
+def _subset(binding, index):
+    """A binding of a subset of the points: for linear poses the weight rows suffice."""
+    return eqx.tree_at(lambda b: (b.points, b.weights), binding, (binding.points[index], binding.weights[index]))
+
+
+def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided: bool, init, target_faces):
+    """Run the scan solver on prepared `_FitData`: `(x, history, terms, final, final_terms)`."""
+    from ._fit_cage import _cage_from_params, _fit_loss_fn
+
+    binding = data.binding
+    dtype = data.rest.dtype
+    scale = float(data.scale)
+    target = np.asarray(data.target, dtype=np.float64)
+    rest = np.asarray(data.rest, dtype=np.float64)
+    if init is not None:
+        u = (init - data.rest) / data.scale
+    else:
+        u = jnp.zeros_like(data.rest)
+        if schedule.align != "none" and data.symmetry is None and schedule.align_iterations > 0:
+            rng = np.random.default_rng(schedule.seed)
+            pts = np.asarray(binding.points, dtype=np.float64)
+            sub = rng.choice(len(pts), min(len(pts), 2000), replace=False)
+            tsub = target[rng.choice(len(target), min(len(target), 2000), replace=False)]
+            s, rot, t = align_to_scan(pts[sub], tsub, kind=schedule.align, iterations=schedule.align_iterations,
+                                      trim=schedule.align_trim, one_sided=one_sided)
+            data = eqx.tree_at(lambda d: d.rest, data, jnp.asarray(s * rest @ rot.T + t, dtype=dtype))
+    loss_fn = _fit_loss_fn(kind, robust, one_sided)
+    lbfgs = make_optimizer("lbfgs", 1.0)
+    to_target = SurfaceIndex(target, target_faces) if kind == "point_to_surface" else PointIndex(target)
+    normals = cloud_normals(target) if kind == "chamfer" and not one_sided and any(schedule.plane) else None
+    linear = get_method(binding.method).pose is None and data.constraint_index is None
+    rng = np.random.default_rng(schedule.seed + 1)
+    floor = float(data.robust_scale)
+    histories, term_histories = [], []
+    base_rigidity = data.weights["rigidity"]
+    for stage_rigidity, n_samples, plane in zip(schedule.rigidity, schedule.samples, schedule.plane, strict=True):
+        n = binding.n_points
+        if linear and n_samples is not None and n_samples < n:
+            stage_binding = _subset(binding, jnp.asarray(np.sort(rng.choice(n, n_samples, replace=False))))
+        else:
+            stage_binding = binding
+        weights = dict(data.weights, rigidity=base_rigidity + jnp.asarray(stage_rigidity, dtype=dtype))
+        stage = eqx.tree_at(lambda d: (d.binding, d.weights), data, (stage_binding, weights))
+        for _ in range(schedule.iterations):
+            stage = _match(stage, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params,
+                           normals if plane > 0 else None, plane)
+            u, history, terms, _, _ = optimize(loss_fn, u, stage, lbfgs, schedule.inner_steps)
+            histories.append(history)
+            term_histories.append(terms)
+    data = eqx.tree_at(lambda d: d.weights, data, dict(data.weights, rigidity=base_rigidity))
+    data = _match(data, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, None, 0.0)
+    final, final_terms = loss_fn(u, data)
+    history = jnp.concatenate(histories)
+    terms = {k: jnp.concatenate([t[k] for t in term_histories]) for k in term_histories[0]}
+    return _cage_from_params(u, data), history, terms, final, final_terms
+
+
+def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_from_params, normals, plane):
+    """Nearest neighbours both ways at the current cage, and the robust scale from their residuals."""
+    x = cage_from_params(u, data)
+    posed = np.asarray(_deform(data.binding, x), dtype=np.float64)
+    d_back, tm = PointIndex(posed).query(target)
+    residuals = [d_back]
+    mt = np.zeros(len(posed), dtype=np.int32)
+    if not one_sided:
+        d_fwd, mt = to_target.query(posed)
+        residuals.append(d_fwd)
+    r = np.sqrt(np.concatenate(residuals)) / scale
+    sigma = max(floor, schedule.robust_factor * float(np.median(r)))
+    dtype = data.rest.dtype
+    matches = Matches(jnp.asarray(mt), jnp.asarray(tm))
+    if normals is not None:
+        matches = Matches(matches.model_to_target, matches.target_to_model, jnp.asarray(normals[mt], dtype=dtype),
+                          jnp.asarray(plane, dtype=dtype))
+    return eqx.tree_at(lambda d: (d.matches, d.robust_scale), data, (matches, jnp.asarray(sigma, dtype=dtype)),
+                       is_leaf=lambda v: v is None)
