@@ -61,9 +61,9 @@ class ScanSchedule(eqx.Module):
     align_trim: float = eqx.field(static=True, default=0.1)
     rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 0.0))
     samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None))
-    plane: tuple[float, ...] = eqx.field(static=True, default=(10.0, 10.0, 10.0, 1.0, 0.0))
-    iterations: int = eqx.field(static=True, default=6)
-    inner_steps: int = eqx.field(static=True, default=15)
+    plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 0.0))
+    iterations: int = eqx.field(static=True, default=10)
+    inner_steps: int = eqx.field(static=True, default=10)
     robust_factor: float = eqx.field(static=True, default=3.0)
     seed: int = eqx.field(static=True, default=0)
 
@@ -161,7 +161,7 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
     loss_fn = _fit_loss_fn(kind, robust, one_sided)
     lbfgs = make_optimizer("lbfgs", 1.0)
     to_target = SurfaceIndex(target, target_faces) if kind == "point_to_surface" else PointIndex(target)
-    normals = cloud_normals(target) if kind == "chamfer" and not one_sided and any(schedule.plane) else None
+    normals = cloud_normals(target) if kind == "chamfer" and not one_sided else None
     linear = get_method(binding.method).pose is None and data.constraint_index is None
     rng = np.random.default_rng(schedule.seed + 1)
     floor = float(data.robust_scale)
@@ -177,12 +177,12 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
         stage = eqx.tree_at(lambda d: (d.binding, d.weights), data, (stage_binding, weights))
         for _ in range(schedule.iterations):
             stage = _match(stage, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params,
-                           normals if plane > 0 else None, plane)
+                           normals, plane)
             u, history, terms, _, _ = optimize(loss_fn, u, stage, lbfgs, schedule.inner_steps)
             histories.append(history)
             term_histories.append(terms)
     data = eqx.tree_at(lambda d: d.weights, data, dict(data.weights, rigidity=base_rigidity))
-    data = _match(data, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, None, 0.0)
+    data = _match(data, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, normals, 0.0)
     final, final_terms = loss_fn(u, data)
     history = jnp.concatenate(histories)
     terms = {k: jnp.concatenate([t[k] for t in term_histories]) for k in term_histories[0]}

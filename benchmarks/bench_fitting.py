@@ -1,0 +1,201 @@
+"""Cage fitting to unordered scans: the scan solver of `fit_cage` against today's dense Adam fit.
+
+    python benchmarks/bench_fitting.py            # Spot and a bar, 5,000-point clouds
+    python benchmarks/bench_fitting.py --smoke    # seconds, for CI
+
+Cases: a model bound to its cage with MVC, deformed by a known cage (a smooth large deformation:
+one end turns about a side axis, a gentle twist and two broad bumps, no folds; scaled so the mean
+cage-vertex displacement is 8% of the cage diagonal), then 5,000 of the deformed model's vertices
+in random order: clean, with Gaussian noise (0.2% of the diagonal per coordinate), or with 5% of
+them replaced by outliers uniform in the bounding box, or a partial scan (the half of the
+points on one side of a plane). Models: Spot subdivided once (11,714 vertices, its 120-vertex
+cage) and a capsule bar (a box cage, 6 x 2 x 2 quads).
+
+Errors are relative to the cage diagonal: `cage` the largest vertex error against the true cage,
+`model` the symmetric Hausdorff distance between the posed and the true deformed vertex sets.
+Times are wall seconds of a second call (compiled), `x bind` the ratio to the warm MVC bind of
+the same model measured in this run (`cold s`: the first call, with compilation). The dense
+Adam reference (`fit_cage(binding, cloud, loss="chamfer", solver="descent", optimizer="adam",
+steps=500, smoothness=1e-3)`) runs a few of its 500 steps; its `s` is projected to 500 steps and
+its errors are those after the steps run. The goal:
+model 5e-3, cage 2e-2 within 100x the bind time, twice that with noise or outliers.
+
+The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
+SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _timing import best_time, parser, print_table, setup  # noqa: E402
+
+
+def _rotations(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Rodrigues: `(n, 3, 3)` rotations about the unit `axis` by `angles (n,)`."""
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+    return np.eye(3)[None] + s * k[None] + (1 - c) * (k @ k)[None]
+
+
+def _field(p, frame, alpha):
+    c, half, e, side, sign, centres, vec, diag = frame
+    s = sign * (p - c) @ e / half
+    t = np.clip((s - 0.2) / 0.8, 0.0, 1.0)
+    turn = alpha * t * t * (3 - 2 * t)  # smoothstep: the far end turns, the rest stays
+    pivot = c + sign * 0.2 * half * e
+    q = np.einsum("nij,nj->ni", _rotations(e, alpha * 0.3 * s), p - c) + c
+    q = np.einsum("nij,nj->ni", _rotations(side, turn), q - pivot) + pivot
+    g = np.exp(-np.sum((p[:, None] - centres[None]) ** 2, axis=-1) / (0.35 * diag) ** 2)
+    return q + alpha * g @ vec
+
+
+def deformed_cage(vertices: np.ndarray, seed: int, mean: float = 0.08) -> np.ndarray:
+    """A known smooth large deformation of the cage vertices with the given mean displacement."""
+    rng = np.random.default_rng(seed)
+    v = np.asarray(vertices, dtype=np.float64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    ext, diag = hi - lo, float(np.linalg.norm(hi - lo))
+    long = int(np.argmax(ext))
+    e = np.eye(3)[long]
+    side = np.eye(3)[(long + 1 + rng.integers(2)) % 3]
+    sign = rng.choice([-1.0, 1.0])
+    centres = v[rng.choice(len(v), 2, replace=False)]
+    vec = rng.normal(size=(2, 3))
+    vec *= 0.08 * diag / np.linalg.norm(vec, axis=1, keepdims=True)
+    frame = (0.5 * (lo + hi), 0.5 * ext[long], e, side, sign, centres, vec, diag)
+    a, b = 0.0, 3.0
+    for _ in range(50):  # bisection on the amplitude
+        mid = 0.5 * (a + b)
+        m = np.mean(np.linalg.norm(_field(v, frame, mid) - v, axis=1)) / diag
+        a, b = (mid, b) if m < mean else (a, mid)
+    return _field(v, frame, 0.5 * (a + b))
+
+
+def hausdorff(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.spatial import cKDTree
+
+    return float(max(cKDTree(b).query(a)[0].max(), cKDTree(a).query(b)[0].max()))
+
+
+def models(smoke: bool):
+    import trimesh
+
+    from cagejax import shapes
+
+    mesh, cage = shapes.spot()
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if not smoke:
+        v, f = trimesh.remesh.subdivide(v, f)
+    out = [("spot", v, f, cage, 2)]
+    if not smoke:
+        bar = trimesh.creation.capsule(height=2.4, radius=0.35, count=[48, 48])
+        bar.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+        bv, bf = trimesh.remesh.subdivide(np.asarray(bar.vertices), np.asarray(bar.faces))
+        box = shapes.box(lo=(-1.7, -0.5, -0.5), hi=(1.7, 0.5, 0.5), divisions=(6, 2, 2))
+        out.append(("bar", bv, bf, box, 0))
+    return out
+
+
+def clouds(posed: np.ndarray, diag: float, n: int, rng):
+    """Shuffled clouds of `n` deformed model vertices: clean, noisy, with outliers, partial."""
+    clean = posed[rng.choice(len(posed), n, replace=False)]
+    noisy = clean + rng.normal(size=clean.shape) * 0.002 * diag
+    outliers = clean.copy()
+    k = n // 20
+    lo, hi = posed.min(axis=0), posed.max(axis=0)
+    outliers[rng.choice(n, k, replace=False)] = rng.uniform(lo, hi, (k, 3))
+    centre = posed.mean(axis=0)
+    direction = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+    partial = clean[(clean - centre) @ direction > 0]
+    return {"clean": clean, "noise": noisy, "outliers": outliers, "partial": partial}
+
+
+def main() -> None:
+    args = parser(__doc__.splitlines()[0]).parse_args()
+    setup(args)
+    import cagejax as cj
+    from cagejax import fit
+    from cagejax.fit._losses import _nearest_index
+    from cagejax.fit._neighbours import PointIndex
+
+    dtype = np.float32 if args.float32 else np.float64
+    n_cloud = 500 if args.smoke else 5000
+    smoke_schedule = fit.ScanSchedule(rigidity=(1.0, 0.0), samples=(None, None), plane=(1000.0, 0.0), iterations=2,
+                                      inner_steps=3)
+    rows, nn_rows = [], []
+    for name, v, _faces, cage, seed in models(args.smoke):
+        diag = cage.diagonal()
+        cj.bind(v[:10].astype(dtype), cage)  # compile MVC
+        bind_s = best_time(lambda v=v, cage=cage: cj.bind(v.astype(dtype), cage).weights, repeat=2, warmup=0)
+        binding = cj.bind(v.astype(dtype), cage)
+        truth = deformed_cage(np.asarray(cage.vertices), seed)
+        posed = np.asarray(binding.deform(truth.astype(dtype)), dtype=np.float64)
+        disp = np.linalg.norm(truth - np.asarray(cage.vertices), axis=1) / diag
+        print(f"{name}: {len(v)} vertices, {cage.n_vertices}-vertex cage; true cage displacement mean {disp.mean():.3f}, "
+              f"max {disp.max():.3f} of the diagonal; MVC bind {bind_s:.3f} s")
+        rng = np.random.default_rng(0)
+        targets = clouds(posed, diag, n_cloud, rng)
+
+        # one nearest-neighbour matching both ways: host KD-tree vs dense JAX search
+        cloud = targets["clean"]
+        dense = jax.jit(lambda a, b: (_nearest_index(a, b), _nearest_index(b, a)))
+        t_dense = best_time(dense, posed.astype(dtype), cloud.astype(dtype), repeat=2)
+        t_tree = best_time(lambda c=cloud, p=posed: (PointIndex(c).query(p), PointIndex(p).query(c)), repeat=2)
+        nn_rows.append({"model": name, "pairs": f"{len(posed)} x {len(cloud)}", "kd-tree s": t_tree,
+                        "dense jax s": t_dense, "dense / tree": t_dense / t_tree})
+
+        dense_steps = 10 if args.smoke else 25
+        runs = [("clean", f"descent adam, {dense_steps} of 500 steps", dict(solver="descent", optimizer="adam",
+                                                                           steps=dense_steps, smoothness=1e-3))]
+        for cond in ("clean", "noise", "outliers"):
+            runs.append((cond, "scan (defaults)", {}))
+        runs += [("outliers", "scan robust=True", dict(robust=True)),
+                 ("outliers", "scan robust='trimmed'", dict(robust="trimmed")),
+                 ("noise", "scan robust=True", dict(robust=True)),
+                 ("partial", "scan (defaults)", {}),
+                 ("partial", "scan one_sided=True", dict(one_sided=True)),
+                 ("clean", "scan, last stage plane=10", dict(solver=fit.ScanSchedule(
+                     plane=(1000.0, 1000.0, 1000.0, 100.0, 10.0))))]
+        if args.smoke:
+            runs = runs[:2]
+        for cond, label, kw in runs:
+            kw = dict(kw)
+            if args.smoke and "solver" not in kw:
+                kw["solver"] = smoke_schedule
+            target = targets[cond].astype(dtype)
+            start = time.perf_counter()
+            res = fit.fit_cage(binding, target, loss="chamfer", **kw)
+            cold = time.perf_counter() - start
+            if kw.get("solver") == "descent" or args.smoke:
+                warm = cold  # one run: the dense steps are slow, their compilation a small part
+            else:
+                start = time.perf_counter()
+                res = fit.fit_cage(binding, target, loss="chamfer", **kw)
+                warm = time.perf_counter() - start
+            cage_err = float(np.linalg.norm(res.cage_vertices - truth, axis=1).max() / diag)
+            model_err = hausdorff(res.points, posed) / diag
+            bound = 1.0 if cond in ("clean", "partial") else 2.0
+            ok = model_err <= 5e-3 * bound and cage_err <= 2e-2 * bound and warm <= 100 * bind_s
+            row = {"model": name, "target": cond, "method": label, "cold s": cold, "s": warm,
+                   "x bind": warm / bind_s, "cage": cage_err, "model err": model_err, "goal": "yes" if ok else "no"}
+            if kw.get("solver") == "descent":
+                row["s"] = warm * 500 / kw["steps"]  # the 500-step fit, projected from the steps run
+                row["x bind"] = row["s"] / bind_s
+                row["goal"] = "no (projected time)"
+            rows.append(row)
+            print_table(rows[-1:])
+    print()
+    print_table(nn_rows)
+    print()
+    print_table(rows)
+
+
+if __name__ == "__main__":
+    main()
