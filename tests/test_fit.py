@@ -165,3 +165,127 @@ def test_errors(setup):
         fit.fit_cage(cage, points[:20])
     with pytest.raises(ValueError, match="both deformed_cage and target"):
         fit.fit_rest_cage(points, cage, target=points)
+
+
+# ----------------------------------------------------------------------------- scans (unordered clouds)
+
+
+def _hausdorff(a, b):
+    from scipy.spatial import cKDTree
+
+    return max(cKDTree(b).query(a)[0].max(), cKDTree(a).query(b)[0].max())
+
+
+@pytest.fixture(scope="module")
+def scan_case():
+    """A lumpy, asymmetric blob (642 vertices) in a 26-vertex box cage, a smooth known deformation
+    (bend and shear), and 600 of its deformed vertices in random order."""
+    cage = shapes.box(divisions=(2, 2, 2))
+    u = np.asarray(shapes.icosphere(3).vertices)
+    lumps = 1.0 + 0.25 * np.sin(3 * u[:, 0] + 1) * np.cos(2 * u[:, 1]) + 0.15 * u[:, 2] ** 3 + 0.1 * u[:, 0] * u[:, 1]
+    model = 0.7 * u * lumps[:, None] * np.array([1.0, 0.8, 0.6])
+    v = np.asarray(cage.vertices)
+    truth = v + np.stack([0.15 * v[:, 1] ** 2, 0.2 * np.sin(1.5 * v[:, 0]), 0.1 * v[:, 0] * v[:, 1]], axis=1)
+    binding = cj.bind(model, cage)
+    posed = np.asarray(binding.deform(truth))
+    rng = np.random.default_rng(0)
+    cloud = posed[rng.permutation(len(posed))[:600]]
+    return cage, binding, truth, posed, cloud, rng
+
+
+def _errors(res, truth, posed, cage):
+    """Mean cage-vertex error (the box's corners, far from the model, are weakly determined) and the
+    model's symmetric Hausdorff error, relative to the diagonal."""
+    return (np.linalg.norm(res.cage_vertices - truth, axis=1).mean() / cage.diagonal(),
+            _hausdorff(res.points, posed) / cage.diagonal())
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_scan_recovers_known_cage_from_shuffled_cloud(scan_case, noise):
+    cage, binding, truth, posed, cloud, rng = scan_case
+    rest_err = np.linalg.norm(truth - np.asarray(cage.vertices), axis=1).mean() / cage.diagonal()
+    target = cloud + rng.normal(size=cloud.shape) * noise * cage.diagonal()
+    res = fit.fit_cage(binding, target, loss="chamfer")
+    cage_err, model_err = _errors(res, truth, posed, cage)
+    bound = 1.0 if noise == 0 else 2.0
+    assert model_err < 1e-2 * bound and cage_err < 0.8 * rest_err, (cage_err, model_err, rest_err)
+    assert np.all(np.isfinite(res.loss_history)) and res.loss < 0.05 * res.loss_history[0]
+
+
+def test_scan_outliers_need_robust(scan_case):
+    cage, binding, truth, posed, cloud, rng = scan_case
+    target = cloud.copy()
+    k = len(cloud) // 20
+    target[rng.choice(len(cloud), k, replace=False)] = rng.uniform(posed.min(0), posed.max(0), (k, 3))
+    cage_err, model_err = _errors(fit.fit_cage(binding, target, loss="chamfer", robust=True), truth, posed, cage)
+    assert model_err < 2e-2, (cage_err, model_err)
+    plain = _errors(fit.fit_cage(binding, target, loss="chamfer", solver=fit.ScanSchedule(
+        rigidity=(1.0, 0.0), samples=(None, None), plane=(1000.0, 0.0), iterations=5)), truth, posed, cage)
+    assert plain[1] > 2 * model_err  # without a robust penalty the outliers pull the model
+
+
+def test_scan_partial_one_sided(scan_case):
+    cage, binding, truth, posed, cloud, _ = scan_case
+    seen = cloud[cloud[:, 0] > -0.2]  # the scanner sees a bit more than half
+    res = fit.fit_cage(binding, seen, loss="chamfer", one_sided=True)
+    visible = posed[:, 0] > 0.0
+    from scipy.spatial import cKDTree
+
+    seen_err = cKDTree(res.points).query(posed[visible])[0].max() / cage.diagonal()
+    rest_err = cKDTree(np.asarray(binding.points)).query(posed[visible])[0].max() / cage.diagonal()
+    assert seen_err < 2e-2 and seen_err < 0.5 * rest_err, (seen_err, rest_err)
+
+
+def test_align_to_scan_recovers_a_similarity():
+    rng = np.random.default_rng(5)
+    u = np.asarray(shapes.icosphere(2).vertices)
+    points = u * (1.0 + 0.25 * np.sin(3 * u[:, 0] + 1) * np.cos(2 * u[:, 1]) + 0.15 * u[:, 2] ** 3)[:, None]
+    angle = 0.1
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1.0]])
+    target = 1.2 * points @ rot.T + np.array([0.1, -0.05, 0.2])
+    s, r, t = fit.align_to_scan(points, target[rng.permutation(len(target))], iterations=40, trim=0.0)
+    np.testing.assert_allclose([s, *r.ravel(), *t], [1.2, *rot.ravel(), 0.1, -0.05, 0.2], atol=1e-8)
+
+
+@pytest.mark.parametrize("loss,robust,one_sided", [("chamfer", "geman_mcclure", False), ("chamfer", "huber", True),
+                                                   ("point_to_surface", "trimmed", False)])
+def test_robust_loss_gradients_match_finite_differences(setup, loss, robust, one_sided):
+    cage, points, truth = setup
+    binding = cj.bind(points[:60], cage)
+    sphere = shapes.icosphere(1, radius=0.7)
+    target, faces = np.asarray(sphere.vertices) * np.array([1.1, 0.9, 1.0]), np.asarray(sphere.triangles)
+    f = jax.jit(lambda x: fit.fitting_loss(binding, x, target, loss=loss, target_faces=faces, robust=robust,
+                                           robust_scale=0.05, one_sided=one_sided, rigidity=0.5)[0])
+    x0 = 0.5 * (np.asarray(cage.vertices) + truth)
+    check_grads(f, (x0,), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_fixed_match_data_term_gradients(setup):
+    from cagejax.fit._losses import Matches, data_term
+
+    cage, points, truth = setup
+    binding = cj.bind(points[:60], cage)
+    rng = np.random.default_rng(6)
+    target = jnp.asarray(rng.uniform(-0.8, 0.8, (40, 3)))
+    normals = rng.normal(size=(60, 3))
+    matches = Matches(jnp.asarray(rng.integers(0, 40, 60)), jnp.asarray(rng.integers(0, 60, 40)),
+                      jnp.asarray(normals / np.linalg.norm(normals, axis=1, keepdims=True)), jnp.asarray(10.0))
+    f = jax.jit(lambda x: data_term("chamfer", binding.deform(x), target, None, 2.0, robust="geman_mcclure",
+                                    robust_scale=0.1, matches=matches))
+    check_grads(f, (0.5 * (np.asarray(cage.vertices) + truth),), order=1, modes=("rev",), eps=1e-6, atol=1e-6,
+                rtol=1e-5)
+
+
+def test_scan_option_errors(setup):
+    cage, points, _ = setup
+    binding = cj.bind(points[:20], cage)
+    with pytest.raises(cj.OptionError, match="apply to solver='descent'"):
+        fit.fit_cage(binding, points[:10], loss="chamfer", steps=10)
+    with pytest.raises(cj.OptionError, match="one value per stage"):
+        fit.ScanSchedule(rigidity=(1.0,), samples=(None, None))
+    with pytest.raises(cj.OptionError, match="align"):
+        fit.ScanSchedule(align="affine")
+    with pytest.raises(cj.OptionError, match="robust"):
+        fit.fit_cage(binding, points[:10], loss="chamfer", robust="cauchy")
+    with pytest.raises(cj.OptionError, match="correspondences"):
+        fit.fit_cage(binding, points[:20], solver=fit.ScanSchedule())
