@@ -53,7 +53,10 @@ class ScanSchedule(eqx.Module):
       ICP converge along the surface; the last stage should be 0 (the Chamfer distance itself).
     - `iterations`: nearest-neighbour matchings per stage; `inner_steps`: L-BFGS steps between
       matchings.
-    - `robust_factor`: robust scale over the median residual; `seed`: of the subsets.
+    - `robust_factor`: robust scale over the median residual (default 10: a smaller scale also
+      discounts the parts of the model that are still far from their targets early on, and the
+      fit stalls; measured on Spot with 5% outliers, 3 gave a model error 4x larger);
+      `seed`: of the subsets.
     """
 
     align: str = eqx.field(static=True, default="similarity")
@@ -64,7 +67,7 @@ class ScanSchedule(eqx.Module):
     plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 0.0))
     iterations: int = eqx.field(static=True, default=10)
     inner_steps: int = eqx.field(static=True, default=10)
-    robust_factor: float = eqx.field(static=True, default=3.0)
+    robust_factor: float = eqx.field(static=True, default=10.0)
     seed: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
