@@ -66,9 +66,8 @@ def main(argv=None):
         rows.append({"task": f"deform: {name}", "x1_ms": 1e3 * t1, "x8_ms": 1e3 * t8})
     for r in rows:
         r["x1_vs_mvc"] = r["x1_ms"] / rows[0]["x1_ms"]
-    print(
-        f"{len(points)} points, {len(mb.blend_point_ids)} in the blend zone, float{'32' if args.float32 else '64'}"
-    )
+    precision = "float32" if args.float32 else "float64"
+    print(f"{len(points)} points, {len(mb.blend_point_ids)} in the blend zone, {precision}")
     print_table(rows)
 
     # animate: one vmap vs a loop of deform calls
@@ -87,7 +86,7 @@ def main(argv=None):
         def loop(b=b, one=one, cages=cages):
             return [one(b, c) for c in cages]
 
-        t_loop = best_time(loop, repeat=repeat)
+        t_loop = best_time(loop, repeat=repeat)  # the same frames, one deform call each
         row = {"method": name, "frames": frames, "animate_ms": 1e3 * t_anim, "loop_of_deform_ms": 1e3 * t_loop}
         rows.append({**row, "ratio": t_anim / t_loop})
     print_table(rows)
@@ -100,7 +99,8 @@ def main(argv=None):
     bones = [(0, 1), (1, 2), (2, 3)]
     angles = jnp.asarray([[0.0, 0.0, 0.0], [0.25, 0.0, 0.0], [-0.4, 0.6, 0.0]], dtype=dtype)
     rows = []
-    for name, b in (("mvc", mvc), ("green", green)):
+    # --smoke: the linear fit only (the Levenberg-Marquardt fit through Green posing compiles for minutes)
+    for name, b in (("mvc", mvc),) + ((("green", green),) if not args.smoke else ()):
         rig = skeleton.bind_skeleton(b, joints, bones)
         pose = jax.jit(lambda r, a: r.pose(rotations=skeleton.rotation_matrix(a)))
         t_pose = best_time(pose, rig, angles, repeat=repeat)

@@ -34,8 +34,15 @@ def bindings(scene):
     return {m: cj.bind(points, cage, m) for m in ("mvc", "green")}
 
 
-@pytest.mark.parametrize("interpolation", ["linear", "catmull-rom"])
-@pytest.mark.parametrize("method", ["mvc", "green"])
+@pytest.mark.parametrize(
+    ("method", "interpolation"),
+    [
+        ("mvc", "catmull-rom"),
+        ("green", "linear"),
+        pytest.param("mvc", "linear", marks=pytest.mark.slow),
+        pytest.param("green", "catmull-rom", marks=pytest.mark.slow),
+    ],
+)
 def test_keyframes_reproduced_exactly(scene, bindings, method, interpolation):
     cage, points, _, keys = scene
     b = bindings[method]
@@ -66,9 +73,10 @@ def test_interpolation_values():
         interpolate_keyframes(kt, kv, [0.0], "cubic")
 
 
-def test_animate_gradient(scene, bindings):
+@pytest.mark.parametrize("method", ["mvc", pytest.param("green", marks=pytest.mark.slow)])
+def test_animate_gradient(scene, bindings, method):
     _, _, _, keys = scene
-    b = bindings["green"]
+    b = bindings[method]
     key_list = [keys[t] for t in sorted(keys)]
 
     def loss(stacked):

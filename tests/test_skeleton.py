@@ -89,6 +89,7 @@ def test_joints_round_trip(bar, rig_mvc):
     np.testing.assert_allclose(c_back, edited, atol=1e-10 * cage.diagonal())
 
 
+@pytest.mark.slow
 def test_pose_gradient_matches_finite_differences(bar, rig_mvc):
     cage, points, _, _ = bar
     target = points + 0.1 * np.sin(points)
@@ -107,6 +108,25 @@ def test_pose_gradient_matches_finite_differences(bar, rig_mvc):
     )
     g = jax.grad(loss)(jnp.zeros((3, 3)))  # at the rest pose (Rodrigues at angle 0)
     assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_pose_gradient_wrt_transforms(bar, rig_mvc):
+    """The linear fit is a fixed linear map of the LBS targets: its gradient, checked in one
+    direction against central differences."""
+    cage, points, _, _ = bar
+    transforms = np.tile(np.eye(4), (3, 1, 1))
+    transforms[1, :3, :3] = np.asarray(sk.rotation_matrix(jnp.array([0.0, 0.0, 0.3])))
+    direction = np.zeros_like(transforms)
+    direction[:, :3, :] = np.random.default_rng(3).normal(size=(3, 3, 4))
+
+    def loss(t):
+        c, p = rig_mvc.pose(t)
+        return jnp.sum(jnp.sin(p)) + jnp.sum(c**2)
+
+    g = jax.grad(loss)(jnp.asarray(transforms))
+    h = 1e-6
+    fd = (loss(transforms + h * direction) - loss(transforms - h * direction)) / (2 * h)
+    np.testing.assert_allclose(jnp.sum(g * direction), fd, rtol=1e-6)
 
 
 def test_pose_jit_and_float32(bar, rig_mvc):
