@@ -87,8 +87,8 @@ def main(argv=None):
             return [one(b, c) for c in cages]
 
         t_loop = best_time(loop, repeat=repeat)  # the same frames, one deform call each
-        row = {"method": name, "frames": frames, "animate_ms": 1e3 * t_anim, "loop_of_deform_ms": 1e3 * t_loop}
-        rows.append({**row, "ratio": t_anim / t_loop})
+        rows.append({"method": name, "frames": frames, "animate_ms": 1e3 * t_anim})
+        rows[-1].update({"loop_of_deform_ms": 1e3 * t_loop, "ratio": t_anim / t_loop})
     print_table(rows)
 
     # skeleton posing vs one deform
