@@ -315,7 +315,8 @@ def bind_skeleton(
     - `joint_weight`: weight of the joints in the cage fit relative to all the model points
       together (`mu = joint_weight * n / J`), so that the fitted cage carries the posed joints.
     - `reg`: the regulariser's weight relative to the mean diagonal of `W^T W`.
-    - `max_steps`: Levenberg-Marquardt steps for the normal-control methods.
+    - `max_steps`: at most this many Levenberg-Marquardt steps for the normal-control methods
+      (the best iterate so far is used if the steps run out).
 
     **Returns:** a `SkeletonRig` with `pose(...)` (skeleton -> cage) and `joints(cage)`.
     """
