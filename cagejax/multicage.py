@@ -661,7 +661,12 @@ def bind(
         [_winding_numbers(mc.vertices, mc.leaf_triangles(k), p) for k in range(mc.n_leaves)], axis=1
     )
     leaf_of = np.argmax(wind, axis=1)
-    lost = np.flatnonzero(wind[np.arange(len(p)), leaf_of] <= 0.5)
+    lost = np.flatnonzero(~(wind[np.arange(len(p)), leaf_of] > 0.5))
+    if lost.size:  # points on a leaf's boundary (e.g. on a shared face) belong to that leaf
+        dist = np.stack([_distances(mc.vertices, mc.leaf_triangles(k), p[lost]) for k in range(mc.n_leaves)], 1)
+        on = dist.min(axis=1) <= 1e-9 * mc.diagonal
+        leaf_of[lost[on]] = np.argmin(dist[on], axis=1)
+        lost = lost[~on]
     if lost.size:
         if outside == "error":
             raise BindingError(

@@ -211,6 +211,10 @@ def test_points_outside(split_l):
     np.testing.assert_allclose(mb.deform(split_l.vertices), p, atol=1e-9)
     with pytest.raises(cj.BindingError, match="no exterior extension"):
         mcj.bind(p, split_l, "pmvc", outside="nearest")
+    # points on the boundary of a leaf (an outer face, an edge of the shared face) belong to it
+    on = np.array([[0.0, 1.0, 0.5], [1.0, 0.25, 0.0], [2.0, 0.5, 0.5], [1.0, 1.0, 1.0]])
+    mb = mcj.bind(on, split_l, ["mvc", "green"], blend_width=0.1)
+    np.testing.assert_allclose(mb.deform(2.0 * split_l.vertices), 2.0 * on, atol=1e-9)
 
 
 def _two_boxes(shift=1.0):
