@@ -171,3 +171,14 @@ def test_cli_animate(scene, tmp_path, capsys):
     assert len(err) == 1 and "cagejax animate: error:" in err[0] and ".glb" in err[0]
     assert main([*base, "--times", "0,1", "-o", str(out)]) == 1
     assert "4 keyframe cages" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_animate_multibinding():
+    from cagejax import multicage
+
+    mc = multicage.split_by_plane(shapes.l_prism(), [1.0, 0.0, 0.0], 1.0)
+    p = np.array([[0.5, 0.5, 0.5], [1.5, 0.5, 0.5], [0.5, 1.5, 0.5], [0.95, 0.5, 0.5]])
+    mb = multicage.bind(p, mc, ["mvc", "green"], blend_width=0.1)
+    frames = cj.animate(mb, {0.0: mc.vertices, 1.0: 2.0 * mc.vertices}, 3)
+    np.testing.assert_allclose(frames[1], 1.5 * p, atol=1e-12)  # a uniform scale, halfway
