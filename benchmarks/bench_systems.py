@@ -59,11 +59,19 @@ def main(argv=None):
     green = cj.bind(points, cage, "green", dtype=dtype)
     shared = (mc.vertices + 0.02 * rng.normal(size=mc.vertices.shape)).astype(dtype)
     deformed = (v + 0.02 * rng.normal(size=v.shape)).astype(dtype)
-    for name, b, c in (("single MVC", mvc, deformed), ("single Green", green, deformed),
-                       ("multicage GC head + MVC body", mb, shared)):  # fmt: skip
-        t1 = best_time(deform_fn(b), b, c, repeat=repeat)
-        t8 = best_time(deform_fn(b), b, np.stack([c] * 8), repeat=repeat)
-        rows.append({"task": f"deform: {name}", "x1_ms": 1e3 * t1, "x8_ms": 1e3 * t8})
+    cases = (("single MVC", mvc, deformed), ("single Green", green, deformed),
+             ("multicage GC head + MVC body", mb, shared))  # fmt: skip
+    # interleaved rounds (each case once per round, best over rounds): load drifts hit all alike
+    calls = [(deform_fn(b), b, c) for _, b, c in cases] + [
+        (deform_fn(b), b, np.stack([c] * 8)) for _, b, c in cases
+    ]
+    best = [best_time(fn, b, c, repeat=1) for fn, b, c in calls]
+    for _ in range(repeat - 1):
+        best = [
+            min(t, best_time(fn, b, c, repeat=1, warmup=0)) for t, (fn, b, c) in zip(best, calls, strict=True)
+        ]
+    for k, (name, _, _) in enumerate(cases):
+        rows.append({"task": f"deform: {name}", "x1_ms": 1e3 * best[k], "x8_ms": 1e3 * best[k + len(cases)]})
     for r in rows:
         r["x1_vs_mvc"] = r["x1_ms"] / rows[0]["x1_ms"]
     precision = "float32" if args.float32 else "float64"
