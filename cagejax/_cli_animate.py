@@ -9,32 +9,36 @@ import time
 def _cmd_animate(args) -> int:
     import numpy as np
 
-    from ._animate import animate, check_animation_output, save_animation
+    from ._animate import AnimationError, animate, check_animation_output, save_animation
     from ._cli_core import _bind, _load_deformed, _load_rest
+    from ._errors import OptionError
 
     if args.frames < 1:
-        raise ValueError(f"--frames must be a positive integer, got {args.frames}")
+        raise OptionError(f"--frames must be a positive integer, got {args.frames}")
     if args.fps <= 0:
-        raise ValueError(f"--fps must be positive, got {args.fps}")
+        raise OptionError(f"--fps must be positive, got {args.fps}")
     if len(args.keys) < 1:
-        raise ValueError("give at least one keyframe cage")
+        raise OptionError("give at least one keyframe cage")
     if args.times is not None:
-        key_times = [float(t) for t in args.times.split(",") if t.strip()]
+        try:
+            key_times = [float(t) for t in args.times.split(",") if t.strip()]
+        except ValueError:
+            raise OptionError(f"--times expects comma-separated numbers, got {args.times!r}") from None
         if len(key_times) != len(args.keys):
-            raise ValueError(f"--times gives {len(key_times)} times for {len(args.keys)} keyframe cages")
+            raise OptionError(f"--times gives {len(key_times)} times for {len(args.keys)} keyframe cages")
     else:
         key_times = list(range(len(args.keys)))
     output = check_animation_output(args.output)  # before any work
     mesh, cage = _load_rest(args)
     keys = {t: _load_deformed(path, cage) for t, path in zip(key_times, args.keys, strict=True)}
     if len(keys) != len(args.keys):
-        raise ValueError("keyframe times must be distinct")
+        raise OptionError("keyframe times must be distinct")
     binding = _bind(args, mesh, cage)
     start = time.perf_counter()
     frames = np.asarray(animate(binding, keys, args.frames, interpolation=args.interpolation))
     elapsed = time.perf_counter() - start
     if not np.all(np.isfinite(frames)):
-        raise FloatingPointError("the animation produced non-finite vertices")
+        raise AnimationError("the animation produced non-finite vertices")
     paths = save_animation(output, frames, mesh.faces, np.arange(len(frames)) / args.fps)
     print(
         f"posed {len(frames)} frames in {elapsed:.2f} s; wrote {output}"

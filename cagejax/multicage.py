@@ -637,7 +637,7 @@ def bind(
     **Returns:** a `MultiBinding`; `deform(shared_vertices)` poses the points.
     """
     if not isinstance(multicage, MultiCage):
-        raise TypeError(f"expected a MultiCage, got {type(multicage).__name__}")
+        raise MultiCageError(f"expected a MultiCage, got {type(multicage).__name__}")
     p = np.asarray(points, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3:
         raise BindingError(f"points must have shape (n, 3), got {p.shape}")

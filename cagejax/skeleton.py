@@ -321,7 +321,7 @@ def bind_skeleton(
     **Returns:** a `SkeletonRig` with `pose(...)` (skeleton -> cage) and `joints(cage)`.
     """
     if not isinstance(binding, Binding):
-        raise TypeError(f"expected a Binding, got {type(binding).__name__}")
+        raise SkeletonError(f"expected a Binding, got {type(binding).__name__}")
     j = np.asarray(joints, dtype=float)
     if j.ndim != 2 or j.shape[1] != 3 or len(j) < 2:
         raise SkeletonError(f"joints must have shape (J, 3) with J >= 2, got {j.shape}")
