@@ -10,7 +10,7 @@ def _cmd_animate(args) -> int:
     import numpy as np
 
     from ._animate import AnimationError, animate, check_animation_output, save_animation
-    from ._cli_core import _bind, _load_deformed, _load_rest
+    from ._cli_core import _bind, _load_deformed, _load_rest, parse_method_options
     from ._errors import OptionError
 
     if args.frames < 1:
@@ -33,7 +33,7 @@ def _cmd_animate(args) -> int:
     keys = {t: _load_deformed(path, cage) for t, path in zip(key_times, args.keys, strict=True)}
     if len(keys) != len(args.keys):
         raise OptionError("keyframe times must be distinct")
-    binding = _bind(args, mesh, cage)
+    binding = _bind(args, mesh, cage, parse_method_options(args.method, args.option))
     start = time.perf_counter()
     frames = np.asarray(animate(binding, keys, args.frames, interpolation=args.interpolation))
     elapsed = time.perf_counter() - start
