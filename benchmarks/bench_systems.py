@@ -14,6 +14,28 @@ On Spot (2930 vertices, 120-vertex cage; `--smoke`: a 400-vertex subset):
   against one jitted MVC `deform`; and the Levenberg-Marquardt fit through Green posing.
 
 Timings on a shared machine are noisy: compare the ratios within one run.
+
+Recorded 2026-12-15 on the shared 2-core dev machine (heavily loaded: ~10% of a core for this
+process, so single numbers are noise-dominated; the deform table was not yet interleaved), float64,
+`--frames 24`:
+
+    2930 points, 687 in the blend zone
+    task                                  x1_ms   x8_ms  x1_vs_mvc
+    deform: single MVC                    15.98   23.17  1
+    deform: single Green                  20.17   39.79  1.262
+    deform: multicage GC head + MVC body  0.4695  1.579  0.02938
+    method  frames  animate_ms  loop_of_deform_ms  ratio
+    mvc     24      3.58        16.88              0.2121
+    green   24      17.84       57.03              0.3128
+    method  pose_ms   deform_ms  ratio
+    mvc     0.9859    3.975      0.248
+    green   3.54e+04  0.7208     4.911e+04
+
+The single-MVC deform row (16 ms for a 2930 x 120 product) is load noise; the animation and
+skeleton rows are the meaningful ratios: 24 frames in one vmap take 0.2-0.3x a loop of 24
+jitted `deform` calls, the linear skeleton fit costs about one `deform`, and the
+Levenberg-Marquardt fit through Green posing is slow on the full model (35 s per pose: a dense
+8790 x 360 Jacobian per step and a 360 x 360 Hessian for the implicit derivative).
 """
 
 from __future__ import annotations
@@ -59,16 +81,23 @@ def main(argv=None):
     green = cj.bind(points, cage, "green", dtype=dtype)
     shared = (mc.vertices + 0.02 * rng.normal(size=mc.vertices.shape)).astype(dtype)
     deformed = (v + 0.02 * rng.normal(size=v.shape)).astype(dtype)
-    for name, b, c in (("single MVC", mvc, deformed), ("single Green", green, deformed),
-                       ("multicage GC head + MVC body", mb, shared)):  # fmt: skip
-        t1 = best_time(deform_fn(b), b, c, repeat=repeat)
-        t8 = best_time(deform_fn(b), b, np.stack([c] * 8), repeat=repeat)
-        rows.append({"task": f"deform: {name}", "x1_ms": 1e3 * t1, "x8_ms": 1e3 * t8})
+    cases = (("single MVC", mvc, deformed), ("single Green", green, deformed),
+             ("multicage GC head + MVC body", mb, shared))  # fmt: skip
+    # interleaved rounds (each case once per round, best over rounds): load drifts hit all alike
+    calls = [(deform_fn(b), b, c) for _, b, c in cases] + [
+        (deform_fn(b), b, np.stack([c] * 8)) for _, b, c in cases
+    ]
+    best = [best_time(fn, b, c, repeat=1) for fn, b, c in calls]
+    for _ in range(repeat - 1):
+        best = [
+            min(t, best_time(fn, b, c, repeat=1, warmup=0)) for t, (fn, b, c) in zip(best, calls, strict=True)
+        ]
+    for k, (name, _, _) in enumerate(cases):
+        rows.append({"task": f"deform: {name}", "x1_ms": 1e3 * best[k], "x8_ms": 1e3 * best[k + len(cases)]})
     for r in rows:
         r["x1_vs_mvc"] = r["x1_ms"] / rows[0]["x1_ms"]
-    print(
-        f"{len(points)} points, {len(mb.blend_point_ids)} in the blend zone, float{'32' if args.float32 else '64'}"
-    )
+    precision = "float32" if args.float32 else "float64"
+    print(f"{len(points)} points, {len(mb.blend_point_ids)} in the blend zone, {precision}")
     print_table(rows)
 
     # animate: one vmap vs a loop of deform calls
@@ -87,9 +116,9 @@ def main(argv=None):
         def loop(b=b, one=one, cages=cages):
             return [one(b, c) for c in cages]
 
-        t_loop = best_time(loop, repeat=repeat)
-        row = {"method": name, "frames": frames, "animate_ms": 1e3 * t_anim, "loop_of_deform_ms": 1e3 * t_loop}
-        rows.append({**row, "ratio": t_anim / t_loop})
+        t_loop = best_time(loop, repeat=repeat)  # the same frames, one deform call each
+        rows.append({"method": name, "frames": frames, "animate_ms": 1e3 * t_anim})
+        rows[-1].update({"loop_of_deform_ms": 1e3 * t_loop, "ratio": t_anim / t_loop})
     print_table(rows)
 
     # skeleton posing vs one deform
@@ -100,7 +129,8 @@ def main(argv=None):
     bones = [(0, 1), (1, 2), (2, 3)]
     angles = jnp.asarray([[0.0, 0.0, 0.0], [0.25, 0.0, 0.0], [-0.4, 0.6, 0.0]], dtype=dtype)
     rows = []
-    for name, b in (("mvc", mvc), ("green", green)):
+    # --smoke: the linear fit only (the Levenberg-Marquardt fit through Green posing compiles for minutes)
+    for name, b in (("mvc", mvc),) + ((("green", green),) if not args.smoke else ()):
         rig = skeleton.bind_skeleton(b, joints, bones)
         pose = jax.jit(lambda r, a: r.pose(rotations=skeleton.rotation_matrix(a)))
         t_pose = best_time(pose, rig, angles, repeat=repeat)

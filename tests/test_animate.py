@@ -34,8 +34,15 @@ def bindings(scene):
     return {m: cj.bind(points, cage, m) for m in ("mvc", "green")}
 
 
-@pytest.mark.parametrize("interpolation", ["linear", "catmull-rom"])
-@pytest.mark.parametrize("method", ["mvc", "green"])
+@pytest.mark.parametrize(
+    ("method", "interpolation"),
+    [
+        ("mvc", "catmull-rom"),
+        ("green", "linear"),
+        pytest.param("mvc", "linear", marks=pytest.mark.slow),
+        pytest.param("green", "catmull-rom", marks=pytest.mark.slow),
+    ],
+)
 def test_keyframes_reproduced_exactly(scene, bindings, method, interpolation):
     cage, points, _, keys = scene
     b = bindings[method]
@@ -66,9 +73,10 @@ def test_interpolation_values():
         interpolate_keyframes(kt, kv, [0.0], "cubic")
 
 
-def test_animate_gradient(scene, bindings):
+@pytest.mark.parametrize("method", ["mvc", pytest.param("green", marks=pytest.mark.slow)])
+def test_animate_gradient(scene, bindings, method):
     _, _, _, keys = scene
-    b = bindings["green"]
+    b = bindings[method]
     key_list = [keys[t] for t in sorted(keys)]
 
     def loss(stacked):
@@ -163,3 +171,14 @@ def test_cli_animate(scene, tmp_path, capsys):
     assert len(err) == 1 and "cagejax animate: error:" in err[0] and ".glb" in err[0]
     assert main([*base, "--times", "0,1", "-o", str(out)]) == 1
     assert "4 keyframe cages" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_animate_multibinding():
+    from cagejax import multicage
+
+    mc = multicage.split_by_plane(shapes.l_prism(), [1.0, 0.0, 0.0], 1.0)
+    p = np.array([[0.5, 0.5, 0.5], [1.5, 0.5, 0.5], [0.5, 1.5, 0.5], [0.95, 0.5, 0.5]])
+    mb = multicage.bind(p, mc, ["mvc", "green"], blend_width=0.1)
+    frames = cj.animate(mb, {0.0: mc.vertices, 1.0: 2.0 * mc.vertices}, 3)
+    np.testing.assert_allclose(frames[1], 1.5 * p, atol=1e-12)  # a uniform scale, halfway
