@@ -7,6 +7,9 @@ a fixed number of points (`N`), padded.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from conftest import random_inside_box, random_inside_l
@@ -16,6 +19,7 @@ from scipy.optimize import minimize
 import cagejax as cj
 from cagejax import shapes
 from cagejax.coordinates import NewtonConfig, mec, mlc
+from cagejax.coordinates import OutsideCageError
 
 # FORMULAS.md §13: MEC-1 on the triangulated cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
 MEC_CUBE_REF = [0.005490410027, 0.183797117424, 0.084709262254, 0.126003210296,
@@ -66,14 +70,15 @@ def run(method, cage, points):
 # ---- independent float64 references: the same convex problems, naive NumPy + scipy.optimize --
 
 
-def _mec_reference(x, v, faces):
+def _mec_reference(x, v, faces, prior="eq19"):
     diag = np.linalg.norm(v.max(0) - v.min(0))
+    unit = 1.0 if prior == "eq19" else diag**2 / 12
     log_m = np.zeros(len(v))
     for f in faces:
         p = v[f]
         sub = sum(0.5 * np.linalg.norm(np.cross(p[k] - x, p[(k + 1) % len(f)] - x)) for k in range(len(f)))
         area = 0.5 * np.linalg.norm(sum(np.cross(p[k], p[(k + 1) % len(f)]) for k in range(len(f))))
-        log_m[f] -= np.log((sub - area) / (diag**2 / 12))
+        log_m[f] -= np.log((sub - area) / unit)
     m = np.exp(log_m - log_m.max())
     vt = v - x
 
@@ -98,51 +103,48 @@ def _mec_reference(x, v, faces):
     return lam(res.x)
 
 
-def _mlc_reference(x, v, tris):
-    """Chang et al. 2023 as written in FORMULAS.md §12 (angle form of the coefficients), with
-    the unnormalized face mean vectors."""
+def _mlc_reference(x, v, tris, normalized=True):
+    """Ströter et al. 2024, Section 7.2 (FORMULAS.md §12), naive NumPy: per-face mean vectors
+    ``m_f`` with their coefficients, averaged normalized (``t_i = sum m_f / |m_f|``) or not, the
+    convex MLC on the averaged directions by damped Newton kept inside its domain, and the
+    back-transform. Returns the coordinates and whether the Newton solve converged."""
     e = v - x
-    d = np.linalg.norm(e, axis=1)
-    u = e / d[:, None]
     c = len(v)
-    w_tilde = np.zeros((c, 3))
-    coef = np.zeros((len(tris), 3))
-    for fi, t in enumerate(tris):
-        uu = u[t]
-        beta = np.array([np.arccos(np.clip(uu[k] @ uu[(k + 1) % 3], -1, 1)) for k in range(3)])
-        nh = np.array([np.cross(uu[k], uu[(k + 1) % 3]) for k in range(3)])
-        nh /= np.linalg.norm(nh, axis=1)[:, None]
-        m = 0.5 * (beta[:, None] * nh).sum(0)
-        cf = np.array([(beta[(k + 1) % 3] + beta[k] * nh[k] @ nh[(k + 1) % 3]
-                        + beta[(k + 2) % 3] * nh[(k + 2) % 3] @ nh[(k + 1) % 3]) / (2 * uu[k] @ nh[(k + 1) % 3])
-                       for k in range(3)])  # fmt: skip
-        if np.linalg.det(uu) < 0:
-            m, cf = -m, -cf
-        coef[fi] = cf
-        w_tilde[t] += m
-    norms = np.linalg.norm(w_tilde, axis=1)
-    M = np.zeros((c, c))
-    for fi, t in enumerate(tris):
-        for i in t:
-            M[t, i] += coef[fi] / norms[i]
-    w = w_tilde / norms[:, None]
-
-    def fun(eta):
+    t_sum = np.zeros((c, 3))
+    faces = []
+    for t in tris:
+        q = e[t]
+        normals = [np.cross(q[(k + 1) % 3], q[(k + 2) % 3]) for k in range(3)]
+        theta = [np.arctan2(np.linalg.norm(normals[k]), q[(k + 1) % 3] @ q[(k + 2) % 3]) for k in range(3)]
+        m = sum(theta[k] * normals[k] / (2 * np.linalg.norm(normals[k])) for k in range(3))
+        det = q[0] @ normals[0]
+        a = np.array([normals[k] @ m / det for k in range(3)])  # m = sum_k a_k e_k
+        if det < 0:
+            m, a = -m, -a
+        scale = 1 / np.linalg.norm(m) if normalized else 1.0
+        faces.append((t, a * scale))
+        t_sum[t] += m * scale
+    norms = np.linalg.norm(t_sum, axis=1)
+    w = t_sum / norms[:, None]
+    eta = np.zeros(3)
+    for _ in range(200):
         s = c + w @ eta
-        return np.inf if np.any(s <= 0) else -np.log(s).sum()
-
-    def jac(eta):
-        return -(1 / (c + w @ eta)) @ w
-
-    def hess(eta):
-        mu = 1 / (c + w @ eta)
-        return (w * (mu**2)[:, None]).T @ w
-
-    res = minimize(fun, np.zeros(3), jac=jac, hess=hess, method="trust-exact", options={"gtol": 1e-13})
-    mu = 1 / (c + w @ res.x)
-    assert np.all(M >= -1e-12)
-    lam = (M @ mu) / d
-    return lam / lam.sum()
+        mu = 1 / s
+        g = -mu @ w
+        if np.linalg.norm(g) / mu.sum() < 1e-13:
+            break
+        step = -np.linalg.solve((w * (mu**2)[:, None]).T @ w, g)
+        t = 1.0
+        while t > 1e-14 and (np.any(c + w @ (eta + t * step) <= 0)
+                             or -np.log(c + w @ (eta + t * step)).sum() > -np.log(s).sum() + 1e-4 * t * g @ step):  # fmt: skip
+            t *= 0.5
+        eta = eta + t * step
+    mu = 1 / (c + w @ eta)
+    converged = np.linalg.norm(mu @ w) / mu.sum() < 1e-11
+    lam = np.zeros(c)
+    for t, a in faces:
+        lam[t] += a * (mu[t] / norms[t]).sum()
+    return lam / lam.sum(), converged
 
 
 # ---------------------------------------------------------------------------------------------
@@ -174,10 +176,17 @@ def test_reproduction_partition_positivity_and_reference(method, name):
     diag = cage.diagonal()
     np.testing.assert_allclose(w @ v, x, atol=tol * diag * (4 if method == "mec" else 1))
     np.testing.assert_allclose(info["residual"], np.linalg.norm(w @ v - x, axis=1) / diag, atol=1e-15)
-    ref_fn = _mec_reference if method == "mec" else _mlc_reference
     t = np.asarray(cage.triangles)
-    ref = np.stack([ref_fn(p, v, t) for p in x[:8]])
-    np.testing.assert_allclose(w[:8], ref, atol=1e-8)
+    for i in range(8):
+        if method == "mec":
+            np.testing.assert_allclose(w[i], _mec_reference(x[i], v, t), atol=1e-8)
+            continue
+        ref, ok = _mlc_reference(x[i], v, t)
+        assert ok == (info["fallback"][i] == 0)  # the published solve exists exactly there
+        if not ok:
+            ref, ok = _mlc_reference(x[i], v, t, normalized=False)
+        assert ok
+        np.testing.assert_allclose(w[i], ref, atol=1e-8)
 
 
 @pytest.mark.parametrize("method", ["mec", "mlc"])
@@ -220,13 +229,12 @@ def test_near_faces_of_non_convex_cage(method):
         np.testing.assert_allclose(w[4 * (k + 1) : 4 * (k + 2)], at, atol=50 * h + 1e-9)
 
 
-def test_mec_outside_convex_hull_is_flagged_not_garbage():
+def test_pure_functions_flag_points_outside():
+    """Called directly (no host-side check), points outside get NaN rows flagged as failed."""
     x = np.array([[2.0, 0.0, 0.0], [0.0, 0.0, 1.5], [0.3, 0.2, 0.1]])
     w, info = run("mec", CUBE, x)
     assert list(info["converged"]) == [False, False, True]
     assert np.all(np.isnan(w[:2])) and np.all(np.isfinite(w[2]))
-    with pytest.raises(Exception, match="no valid coordinates"):
-        cj.bind(x, CUBE, method="mec")
 
 
 def test_mlc_outside_is_flagged_or_valid():
@@ -320,13 +328,102 @@ def test_float32(method):
     np.testing.assert_allclose(w @ np.asarray(L.vertices), x, atol=1e-4 * L.diagonal())
 
 
-def test_scale_and_translation_invariance():
-    x = _interior("l", N, seed=8)
-    w, _ = run("mec", L, x)
-    moved = cj.Cage(1e3 * np.asarray(L.vertices) + 5.0, L.triangles)
-    w2, info = run("mec", moved, 1e3 * x + 5.0)
+def test_mec_prior_eq19_by_default_and_scale_invariant_option():
+    """Eq. (19) measures areas in the model's units, so scaling a cage whose vertices have
+    different valences changes the coordinates; the "scale_invariant" prior does not."""
+    x = _interior("l", 8, seed=8)
+    v, t = np.asarray(L.vertices), np.asarray(L.triangles)
+    s, shift = 1e2, 5.0
+    eq19 = jax.jit(lambda p, c: mec(p, c, t))
+    inv = jax.jit(lambda p, c: mec(p, c, t, prior="scale_invariant"))
+    w = np.asarray(eq19(x, v))
+    np.testing.assert_allclose(w[:3], np.stack([_mec_reference(p, v, t) for p in x[:3]]), atol=1e-8)
+    w_scaled = np.asarray(eq19(s * x + shift, s * v + shift))
+    np.testing.assert_allclose(w_scaled[:3], np.stack([_mec_reference(s * p + shift, s * v + shift, t)
+                                                       for p in x[:3]]), atol=1e-8)  # fmt: skip
+    assert np.abs(w_scaled - w).max() > 1e-3  # not scale invariant, as published
+    wi = np.asarray(inv(x, v))
+    np.testing.assert_allclose(wi[:3], np.stack([_mec_reference(p, v, t, "scale_invariant") for p in x[:3]]),
+                               atol=1e-8)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(inv(s * x + shift, s * v + shift)), wi, atol=1e-8)
+    with pytest.raises(cj.OptionError, match="prior"):
+        mec(x, v, t, prior="unit")
+
+
+def test_mlc_published_coordinates_missing_falls_back_and_flags():
+    """FORMULAS.md §12: on the 12-triangle cube the origin is outside the hull of the averaged
+    normalized directions at x = (0.0236, 0.9009, -0.7117); the point gets the unnormalized
+    averaging (reproducing, positive), flagged in the binding."""
+    v, t = np.asarray(CUBE.vertices), np.asarray(CUBE.triangles)
+    bad = np.array([0.0236, 0.9009, -0.7117])
+    _, ok = _mlc_reference(bad, v, t)
+    assert not ok
+    x = np.stack([bad, [0.2, -0.1, 0.4]])
+    w, info = run("mlc", CUBE, x)
     assert info["converged"].all()
-    np.testing.assert_allclose(w2, w, atol=1e-8)
+    assert list(info["fallback"]) == [1, 0]
+    np.testing.assert_allclose(w @ v, x, atol=1e-10 * CUBE.diagonal())
+    assert np.all(w >= 0)
+    ref, ok = _mlc_reference(bad, v, t, normalized=False)
+    assert ok
+    np.testing.assert_allclose(w[0], ref, atol=1e-8)
+    b = cj.bind(x, CUBE, method="mlc")
+    assert b.extra["fallback"].tolist() == [1, 0]
+    np.testing.assert_allclose(b.deform(CUBE.vertices), x, atol=1e-10 * CUBE.diagonal())
+
+
+@pytest.mark.parametrize("method", ["mec", "mlc"])
+def test_just_outside_a_face_behaves_like_on_it(method):
+    """Points outside a face by 1e-13 .. 1e-10 diagonals (within `outside_tol`): the coordinates
+    of their projection, as the other interpolating methods give to that accuracy."""
+    v, t = np.asarray(L.vertices), np.asarray(L.triangles)
+    diag = L.diagonal()
+    targets = np.array([[2.0, 0.5, 0.5], [0.5, 0.5, 0.0], [1.0, 1.5, 0.5], [0.3, 1.7, 1.0]])  # on faces
+    outward = np.array([[1.0, 0, 0], [0, 0, -1.0], [1.0, 0, 0], [0, 0, 1.0]])
+    hs = [1e-13, 1e-12, 1e-10]
+    x = np.concatenate([targets] + [targets + h * diag * outward for h in hs])
+    w, info = run(method, L, x)
+    assert info["converged"].all()
+    assert np.all(w >= 0)
+    for k, h in enumerate(hs):
+        rows = slice(4 * (k + 1), 4 * (k + 2))
+        np.testing.assert_allclose(w[rows], w[:4], atol=1e-9)
+        np.testing.assert_allclose(w[rows] @ v, x[rows], atol=2 * h * diag + 1e-14)
+    b = cj.bind(x, L, method=method)  # the host-side check accepts them
+    np.testing.assert_allclose(b.weights, w, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["mec", "mlc"])
+def test_points_outside_are_refused_before_computing(method):
+    """A clear `CagejaxError` naming how many points and which, not a runtime error from the
+    compiled solve. MEC is defined in the convex hull (also outside a non-convex cage)."""
+    notch = [1.5, 1.5, 0.5]  # outside the L-prism, inside its convex hull
+    x = np.array([[0.5, 0.5, 0.5], [3.0, 0.2, 0.1], notch, [0.5, 0.5, 1.0 + 1e-6], [0.5, -2.0, 0.5]])
+    far = [1, 3, 4] if method == "mec" else [1, 2, 3, 4]
+    with pytest.raises(OutsideCageError, match=rf"{len(far)} of 5 points lie outside") as err:
+        cj.bind(x, L, method=method)
+    assert isinstance(err.value, cj.CagejaxError)
+    assert f"(points {', '.join(map(str, far))};" in str(err.value)
+    assert "outside_tol" in str(err.value)
+    if method == "mec":
+        b = cj.bind(x[[0, 2]], L, method="mec")
+        np.testing.assert_allclose(b.deform(L.vertices), x[[0, 2]], atol=1e-9)
+
+
+def test_cli_reports_outside_points_in_one_line(tmp_path):
+    cube = shapes.cube()
+    model = tmp_path / "model.obj"
+    cj.save_mesh(model, np.array([[0.1, 0.2, 0.3], [0.0, 0.0, 2.0], [0.5, 0.5, 0.5]]), np.array([[0, 1, 2]]))
+    cage = tmp_path / "cage.obj"
+    cj.save_mesh(cage, cube.vertices, cube.triangles)
+    out = tmp_path / "b.npz"
+    out.write_bytes(b"keep")
+    proc = subprocess.run([sys.executable, "-m", "cagejax", "bind", str(model), str(cage), "--method", "mlc",
+                           "-o", str(out)], capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 1
+    assert "1 of 3 points lie outside the cage (points 1;" in proc.stderr
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert out.read_bytes() == b"keep"
 
 
 @pytest.mark.parametrize("method", ["mec", "mlc"])
@@ -339,9 +436,9 @@ def test_bind_and_deform(method):
 
 
 def test_config_validation_and_info():
-    with pytest.raises(ValueError, match="shrink"):
+    with pytest.raises(cj.OptionError, match="shrink"):
         NewtonConfig(shrink=1.5)
-    with pytest.raises(ValueError, match="tol"):
+    with pytest.raises(cj.OptionError, match="tol"):
         NewtonConfig(tol=-1.0)
     assert NewtonConfig().tolerance(np.float32) == pytest.approx(250 * np.finfo(np.float32).eps)
     cfg = NewtonConfig(max_steps=1)

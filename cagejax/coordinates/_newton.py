@@ -1,9 +1,14 @@
-"""Damped Newton for the small (3-unknown) convex dual problems of MEC and MLC.
+"""Batched damped Newton for the small (3-unknown) convex dual problems of MEC and MLC.
 
-The solve is an `optimistix.AbstractMinimiser` run by `optimistix.minimise` with
-`optimistix.ImplicitAdjoint`: derivatives of the solution with respect to the problem data come
-from the implicit function theorem on the stationarity condition ``grad F(y*, args) = 0``; the
-Newton loop itself is never differentiated.
+One solve handles a whole batch of points: every iteration evaluates the objective, gradient
+and 3x3 Hessian of all still-active points at once (vectorized over the batch) and each point
+leaves the loop when it converges, stalls or is proven infeasible (masked convergence); the
+loop ends when no point is active or after `max_steps` iterations.
+
+Derivatives of the solution with respect to the problem data come from the implicit function
+theorem on the stationarity condition ``grad F(y*, args) = 0``:
+``dy* = -H^{-1} d(grad F)/d(args) . d(args)`` (a `jax.custom_jvp`, so reverse mode works by
+transposition); the Newton loop itself is never differentiated.
 """
 
 from __future__ import annotations
@@ -14,25 +19,27 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float
+
+from .._errors import OptionError
 
 
 class NewtonConfig(eqx.Module):
-    """Controls of the per-point damped Newton solve used by `mec` and `mlc`.
+    """Controls of the batched damped Newton solve used by `mec` and `mlc`.
 
     **Fields:**
 
-    - `tol`: stop when the norm of the dual gradient falls below this (the gradient is the
-      reproduction error, measured relative to the cage's bounding-box diagonal for MEC and in
-      units of the unit-vector problem for MLC). `None`: `max(1e-10, 250 * machine epsilon)`
-      (1e-10 in float64, 3e-5 in float32).
-    - `max_steps`: maximum Newton steps; points not converged by then are reported as failed.
+    - `tol`: a point has converged when the norm of its dual gradient falls below this (the
+      gradient is the reproduction error, relative to the cage's bounding-box diagonal for MEC
+      and in units of the unit-vector problem for MLC). `None`: `max(1e-10, 250 * machine
+      epsilon)` (1e-10 in float64, 3e-5 in float32).
+    - `max_steps`: maximum iterations (each one evaluation of the objective and its
+      derivatives per point, accepted Newton steps and step reductions alike); points not
+      converged by then are reported as failed.
     - `armijo`: sufficient-decrease constant of the backtracking (Armijo) line search.
     - `shrink`: step reduction factor of the backtracking.
-    - `max_backtracks`: maximum step reductions per Newton step.
+    - `max_backtracks`: consecutive step reductions after which a point is declared stalled.
     - `boundary_fraction`: MLC only: a step goes at most this fraction of the way to the boundary
       of the domain `{n + eta . w_i > 0}` (explicit step control keeping every log term finite).
     - `ridge`: relative Tikhonov term added to the 3x3 Hessian before solving for the direction
@@ -40,7 +47,7 @@ class NewtonConfig(eqx.Module):
     """
 
     tol: float | None = eqx.field(static=True, default=None)
-    max_steps: int = eqx.field(static=True, default=64)
+    max_steps: int = eqx.field(static=True, default=100)
     armijo: float = eqx.field(static=True, default=1e-4)
     shrink: float = eqx.field(static=True, default=0.5)
     max_backtracks: int = eqx.field(static=True, default=40)
@@ -49,15 +56,15 @@ class NewtonConfig(eqx.Module):
 
     def __check_init__(self):
         if self.tol is not None and not self.tol > 0:
-            raise ValueError(f"NewtonConfig.tol must be positive, got {self.tol}")
+            raise OptionError(f"NewtonConfig.tol must be positive, got {self.tol}")
         if self.max_steps < 1 or self.max_backtracks < 0:
-            raise ValueError("NewtonConfig.max_steps must be >= 1 and max_backtracks >= 0")
+            raise OptionError("NewtonConfig.max_steps must be >= 1 and max_backtracks >= 0")
         if not 0 < self.armijo < 0.5:
-            raise ValueError(f"NewtonConfig.armijo must be in (0, 0.5), got {self.armijo}")
+            raise OptionError(f"NewtonConfig.armijo must be in (0, 0.5), got {self.armijo}")
         if not 0 < self.shrink < 1:
-            raise ValueError(f"NewtonConfig.shrink must be in (0, 1), got {self.shrink}")
+            raise OptionError(f"NewtonConfig.shrink must be in (0, 1), got {self.shrink}")
         if not 0 < self.boundary_fraction < 1:
-            raise ValueError(f"NewtonConfig.boundary_fraction must be in (0, 1), got {self.boundary_fraction}")
+            raise OptionError(f"NewtonConfig.boundary_fraction must be in (0, 1), got {self.boundary_fraction}")
 
     def tolerance(self, dtype) -> float:
         if self.tol is not None:
@@ -65,164 +72,144 @@ class NewtonConfig(eqx.Module):
         return float(max(1e-10, 250 * np.finfo(np.dtype(dtype)).eps))
 
 
-# derivs(y, args) -> (f, grad, hessian, residual); the solve stops when residual <= tol.
-# step_bound(y, direction, args) -> largest step <= 1
+# Per point: derivs(y, args) -> (f, grad, hessian, residual), the point converges when
+# residual <= tol; step_bound(y, direction, args) -> largest step <= 1;
+# infeasible(y, args) -> True when y certifies that the problem has no minimiser.
 Derivs = Callable[[Array, Any], tuple[Array, Array, Array, Array]]
 StepBound = Callable[[Array, Array, Any], Array]
+Certificate = Callable[[Array, Any], Array]
+
+# status codes returned per point
+RUNNING, CONVERGED, STALLED, INFEASIBLE = 0, 1, 2, 3
 
 
-class _NewtonState(eqx.Module):
-    f: Float[Array, ""]
-    grad: Float[Array, " 3"]
-    hessian: Float[Array, "3 3"]
-    residual: Float[Array, ""]
-    stalled: Bool[Array, ""]
+def _adjugate(h):
+    c0 = jnp.cross(h[..., 1, :], h[..., 2, :])
+    c1 = jnp.cross(h[..., 2, :], h[..., 0, :])
+    c2 = jnp.cross(h[..., 0, :], h[..., 1, :])
+    det = jnp.sum(h[..., 0, :] * c0, axis=-1)
+    return jnp.stack([c0, c1, c2], axis=-1), det  # adj(h) (h symmetric: columns = rows)
 
 
-def _solve3(h: Float[Array, "3 3"], g: Float[Array, " 3"], ridge: float) -> Float[Array, " 3"]:
-    """``h^{-1} g`` for a symmetric positive (semi)definite 3x3 ``h``, by the adjugate."""
-    h = h + ridge * jnp.trace(h) * jnp.eye(3, dtype=h.dtype)
-    c0 = jnp.cross(h[1], h[2])
-    c1 = jnp.cross(h[2], h[0])
-    c2 = jnp.cross(h[0], h[1])
-    det = jnp.dot(h[0], c0)
-    adj_g = c0 * g[0] + c1 * g[1] + c2 * g[2]  # adj(h) g (h symmetric)
+def _newton_direction(h, g, ridge: float):
+    """``-h^{-1} g`` for a batch of symmetric positive (semi)definite 3x3 ``h``; ``-g`` where
+    ``h`` is singular."""
+    trace = h[..., 0, 0] + h[..., 1, 1] + h[..., 2, 2]
+    h = h + (ridge * trace)[..., None, None] * jnp.broadcast_to(jnp.eye(3, dtype=h.dtype), h.shape)
+    adj, det = _adjugate(h)
     ok = det > 0
-    return jnp.where(ok, adj_g / jnp.where(ok, det, 1.0), g)
+    d = jnp.einsum("...ij,...j->...i", adj, g) / jnp.where(ok, det, 1.0)[..., None]
+    return -jnp.where(ok[..., None], d, g)
 
 
-class Guarded3x3(lx.AbstractLinearSolver):
-    """Solver for the 3x3 implicit-differentiation systems: the adjugate inverse, and a zero
-    solution (no derivative) where the Hessian is singular or non-finite.
-
-    Singular Hessians only occur at points where the solve failed (their weights are NaN);
-    `lineax.LU` would raise there and take the derivative of every other point with it.
-    """
-
-    def init(self, operator, options):
-        del options
-        if operator.in_size() != 3 or operator.out_size() != 3:
-            raise ValueError("Guarded3x3 solves 3x3 systems only")
-        h = operator.as_matrix()
-        c0, c1, c2 = jnp.cross(h[1], h[2]), jnp.cross(h[2], h[0]), jnp.cross(h[0], h[1])
-        det = jnp.dot(h[0], c0)
-        scale = jnp.max(jnp.abs(h)) ** 3
-        ok = jnp.isfinite(det) & (jnp.abs(det) > 1e3 * jnp.finfo(h.dtype).eps * scale)
-        inv = jnp.stack([c0, c1, c2], axis=1) / jnp.where(ok, det, 1.0)  # inverse = adj / det
-        inv = jnp.where(ok & jnp.all(jnp.isfinite(inv)), inv, 0.0)
-        return inv, False
-
-    def compute(self, state, vector, options):
-        del options
-        inv, transposed = state
-        mat = inv.T if transposed else inv
-        return mat @ vector, lx.RESULTS.successful, {}
-
-    def transpose(self, state, options):
-        inv, transposed = state
-        return (inv, not transposed), {}
-
-    def conj(self, state, options):
-        return state, {}
-
-    def assume_full_rank(self):
-        return True
+def _guarded_inverse(h):
+    """``h^{-1}`` for the implicit derivative; zero where ``h`` is singular or non-finite (only at
+    points whose solve failed: their weights are replaced anyway)."""
+    adj, det = _adjugate(h)
+    scale = jnp.max(jnp.abs(h), axis=(-2, -1)) ** 3
+    ok = jnp.isfinite(det) & (jnp.abs(det) > 1e3 * jnp.finfo(h.dtype).eps * scale)
+    inv = adj / jnp.where(ok, det, 1.0)[..., None, None]
+    ok = ok[..., None, None] & jnp.all(jnp.isfinite(inv), axis=(-2, -1), keepdims=True)
+    return jnp.where(ok, inv, 0.0)
 
 
-class DampedNewton(optx.AbstractMinimiser):
-    """Newton's method with exact derivatives, a backtracking Armijo line search, and an optional
-    explicit bound on the step (to stay inside the domain of a barrier-type objective).
+def _loop(derivs, args, n: int, dtype, config: NewtonConfig, step_bound, infeasible):
+    vd = jax.vmap(derivs)
+    tol = config.tolerance(dtype)
+    min_t = config.shrink**config.max_backtracks
+    y = jnp.zeros((n, 3), dtype)
+    f, g, h, r = vd(y, args)
+    flat_eps = 1e3 * float(np.finfo(np.dtype(dtype)).eps)
+    status = jnp.where(r <= tol, CONVERGED, RUNNING)
+    state = (jnp.array(0), y, f, g, h, r, jnp.ones(n, dtype), status, jnp.zeros(n, jnp.int32))
 
-    Each step takes the Newton direction ``-H^{-1} g`` (falling back to ``-g`` if that is not a
-    descent direction), starts from ``min(1, step_bound)`` and backtracks until
-    ``F(y + t d) <= F(y) + armijo * t * g.d`` with a finite value. Once the change of ``F`` is at
-    its rounding level, a step is accepted when it reduces the gradient norm instead (otherwise
-    Newton stalls about 1e-9 short of the tolerance). The solve stops when the problem's residual
-    (returned by `derivs`) is below `atol`, or when no step is accepted.
-    """
+    def cond(s):
+        return (s[0] < config.max_steps) & jnp.any(s[7] == RUNNING)
 
-    derivs: Derivs = eqx.field(static=True)
-    step_bound: StepBound | None = eqx.field(static=True)
-    config: NewtonConfig = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
-    norm: Callable = eqx.field(static=True, default=optx.two_norm)
-
-    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        return _NewtonState(*self.derivs(y, args), jnp.array(False))
-
-    def step(self, fn, y, args, options, state, tags):
-        cfg = self.config
-        g = state.grad
-        d = -_solve3(state.hessian, g, cfg.ridge)
-        slope = jnp.dot(g, d)
+    def body(s):
+        k, y, f, g, h, r, t, status, steps = s
+        active = status == RUNNING
+        d = _newton_direction(h, g, config.ridge)
+        slope = jnp.sum(g * d, axis=-1)
         descent = slope < 0
-        d = jnp.where(descent, d, -g)
-        slope = jnp.where(descent, slope, -jnp.dot(g, g))
-        t0 = jnp.ones((), y.dtype)
-        if self.step_bound is not None:
-            t0 = jnp.minimum(t0, self.step_bound(y, d, args))
+        d = jnp.where(descent[:, None], d, -g)
+        slope = jnp.where(descent, slope, -jnp.sum(g * g, axis=-1))
+        step = t
+        if step_bound is not None:
+            step = jnp.minimum(step, jax.vmap(step_bound)(y, d, args))
+        y_try = y + step[:, None] * d
+        f2, g2, h2, r2 = vd(y_try, args)
+        armijo = f2 <= f + config.armijo * step * slope
+        # at the rounding level of F, judge the step by the gradient (the residual)
+        flat = (jnp.abs(f2 - f) <= flat_eps * (1.0 + jnp.abs(f))) & (r2 < r)
+        ok = jnp.isfinite(f2) & jnp.all(jnp.isfinite(g2), axis=-1) & (armijo | flat)
+        move = active & ok
+        y = jnp.where(move[:, None], y_try, y)
+        f = jnp.where(move, f2, f)
+        g = jnp.where(move[:, None], g2, g)
+        h = jnp.where(move[:, None, None], h2, h)
+        r = jnp.where(move, r2, r)
+        # after an accepted step the next one starts from the last step size, grown back
+        # towards the full Newton step (fewer rejected trials in the damped phase)
+        t = jnp.where(move, jnp.minimum(1.0, t / config.shrink**2), jnp.where(active, t * config.shrink, t))
+        steps = steps + active.astype(jnp.int32)
+        new = jnp.where(r <= tol, CONVERGED, jnp.where(t < min_t, STALLED, RUNNING))
+        if infeasible is not None:
+            new = jnp.where((new == RUNNING) & jax.vmap(infeasible)(y, args), INFEASIBLE, new)
+        status = jnp.where(active, new, status)
+        return k + 1, y, f, g, h, r, t, status, steps
 
-        def trial(t):
-            return self.derivs(y + t * d, args)
-
-        flat_tol = 1e3 * jnp.finfo(y.dtype).eps * (1.0 + jnp.abs(state.f))
-        g_norm = self.norm(g)
-
-        def accept(t, f_new, g_new):
-            armijo = f_new <= state.f + cfg.armijo * t * slope
-            # at the rounding level of F, judge the step by the gradient (the residual)
-            flat = (jnp.abs(f_new - state.f) <= flat_tol) & (self.norm(g_new) < g_norm)
-            return jnp.isfinite(f_new) & jnp.all(jnp.isfinite(g_new)) & (armijo | flat)
-
-        def cond(carry):
-            t, (f_new, g_new, _, _), k = carry
-            return (~accept(t, f_new, g_new)) & (k < cfg.max_backtracks)
-
-        def body(carry):
-            t, _, k = carry
-            t = t * cfg.shrink
-            return t, trial(t), k + 1
-
-        t, new, _ = jax.lax.while_loop(cond, body, (t0, trial(t0), jnp.array(0)))
-        ok = accept(t, new[0], new[1])
-        new_y = jnp.where(ok, y + t * d, y)
-        old = (state.f, state.grad, state.hessian, state.residual)
-        new_state = _NewtonState(*(jnp.where(ok, a, b) for a, b in zip(new, old, strict=True)), ~ok)
-        aux = fn(new_y, args)[1]
-        return new_y, new_state, aux
-
-    def terminate(self, fn, y, args, options, state, tags):
-        done = (state.residual <= self.atol) | state.stalled | ~jnp.isfinite(state.f)
-        return done, optx.RESULTS.successful
-
-    def postprocess(self, fn, y, aux, args, options, state, tags, result):
-        return y, aux, {}
+    _, y, _, _, _, r, _, status, steps = jax.lax.while_loop(cond, body, state)
+    return y, r, status, steps
 
 
-def newton_solve(
-    objective: Callable[[Array, Any], Array],
+def newton_batch(
     derivs: Derivs,
     args: Any,
     dtype,
     config: NewtonConfig,
+    *,
     step_bound: StepBound | None = None,
-) -> tuple[Float[Array, " 3"], Float[Array, ""], Int[Array, ""]]:
-    """Minimise the convex ``objective(y, args)`` over ``y`` in R^3, starting at 0.
+    infeasible: Certificate | None = None,
+) -> tuple[Float[Array, "n 3"], Float[Array, " n"], Array, Array]:
+    """Minimise the convex per-point objectives (``derivs``) of a batch, starting at 0.
 
-    Returns ``(y*, residual(y*), steps)``. Differentiable in ``args`` by implicit
-    differentiation; the returned gradient norm and step count carry no derivative.
+    ``args`` is a pytree of arrays with the batch on axis 0. Returns ``(y*, residual, status,
+    steps)`` per point (status: `CONVERGED`, `STALLED`, `INFEASIBLE` or `RUNNING` if
+    `max_steps` ran out). Differentiable in ``args`` by implicit differentiation; residual,
+    status and steps carry no derivative.
     """
-    tol = config.tolerance(dtype)
-    solver = DampedNewton(derivs=derivs, step_bound=step_bound, config=config, rtol=0.0, atol=tol)
-    sol = optx.minimise(
-        objective,
-        solver,
-        jnp.zeros(3, dtype),
-        args,
-        max_steps=config.max_steps,
-        adjoint=optx.ImplicitAdjoint(linear_solver=Guarded3x3()),
-        throw=False,
-    )
-    residual = jax.lax.stop_gradient(sol.state.residual)
-    return sol.value, residual, jax.lax.stop_gradient(sol.stats["num_steps"])
+    n = jax.tree_util.tree_leaves(args)[0].shape[0]
+
+    @jax.custom_jvp
+    def solve(a):
+        y, r, status, steps = _loop(derivs, a, n, dtype, config, step_bound, infeasible)
+        return y, jnp.stack([r, status.astype(r.dtype), steps.astype(r.dtype)], axis=1)
+
+    @solve.defjvp
+    def _solve_jvp(primals, tangents):
+        (a,), (da,) = primals, tangents
+        y, info = solve(a)
+        grad = jax.vmap(lambda yy, aa: derivs(yy, aa)[1])
+        _, dg = jax.jvp(lambda aa: grad(y, aa), (a,), (da,))
+        inv = _guarded_inverse(jax.vmap(lambda yy, aa: derivs(yy, aa)[2])(y, a))
+        return (y, info), (-jnp.einsum("bij,bj->bi", inv, dg), jnp.zeros_like(info))
+
+    y, info = solve(args)
+    info = jax.lax.stop_gradient(info)
+    return y, info[:, 0], info[:, 1].astype(jnp.int32), info[:, 2].astype(jnp.int32)
+
+
+def map_batches(fn: Callable[[Array], Any], points: Float[Array, "n 3"], batch_size: int):
+    """``fn`` (a function of a ``(batch_size, 3)`` block) over ``points`` in blocks, padding the
+    last block with copies of the first point; outputs have the points on axis 0."""
+    n = points.shape[0]
+    if batch_size < 1:
+        raise OptionError(f"batch_size must be a positive integer, got {batch_size}")
+    if n <= batch_size:
+        return fn(points)
+    blocks = -(-n // batch_size)
+    pad = blocks * batch_size - n
+    padded = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))]) if pad else points
+    out = jax.lax.map(fn, padded.reshape(blocks, batch_size, 3))
+    return jax.tree_util.tree_map(lambda a: a.reshape(blocks * batch_size, *a.shape[2:])[:n], out)
