@@ -31,7 +31,7 @@ def sample_points(mesh, cage, n: int) -> np.ndarray:
 def main():
     p = parser(__doc__)
     p.add_argument("--points", type=int, default=26_000)
-    p.add_argument("--repeat", type=int, default=2)
+    p.add_argument("--repeat", type=int, default=3)
     args = p.parse_args()
     setup(args)
     import cagejax as cj
@@ -42,25 +42,27 @@ def main():
     chunk = 300 if args.smoke else 8192
     dtype = np.float32 if args.float32 else np.float64
     points = sample_points(mesh, cage, n).astype(dtype)
-    rows = []
-    ref = {}
-    for method in ["mvc", "mec", "mlc"]:
+    methods = ["mvc", "mec", "mlc"]
+    compile_s, warm, bindings = {}, dict.fromkeys(methods, float("inf")), {}
+    for method in methods:
         start = time.perf_counter()
         cj.bind(points[:chunk], cage, method=method, chunk_size=chunk, progress=False).weights.block_until_ready()
-        compile_s = time.perf_counter() - start
-        warm = float("inf")
-        for _ in range(1 if args.smoke else args.repeat):
+        compile_s[method] = time.perf_counter() - start
+    for _ in range(1 if args.smoke else args.repeat):  # interleaved: the load of a shared machine varies
+        for method in methods:
             start = time.perf_counter()
             b = cj.bind(points, cage, method=method, chunk_size=chunk, progress=False)
             b.weights.block_until_ready()
-            warm = min(warm, time.perf_counter() - start)
-        if method == "mvc":
-            ref = {"compile": compile_s, "warm": warm}
+            warm[method] = min(warm[method], time.perf_counter() - start)
+            bindings[method] = b
+    rows = []
+    for method in methods:
+        b = bindings[method]
         err = float(np.abs(np.asarray(b.deform(cage.vertices)) - points).max() / cage.diagonal())
         fallback = int(np.count_nonzero(np.asarray(b.extra["fallback"]))) if "fallback" in b.extra else 0
-        rows.append({"method": method, "points": len(points), "compile_s": compile_s,
-                     "compile_vs_mvc": compile_s / ref["compile"], "warm_s": warm,
-                     "us_per_point": 1e6 * warm / len(points), "warm_vs_mvc": warm / ref["warm"],
+        rows.append({"method": method, "points": len(points), "compile_s": compile_s[method],
+                     "compile_vs_mvc": compile_s[method] / compile_s["mvc"], "warm_s": warm[method],
+                     "us_per_point": 1e6 * warm[method] / len(points), "warm_vs_mvc": warm[method] / warm["mvc"],
                      "max_repro_err/diag": err, "min_weight": float(np.asarray(b.weights).min()),
                      "fallback_points": fallback})  # fmt: skip
     print_table(rows)

@@ -91,9 +91,9 @@ def _near_outside(det, bary, tris: TriangleSet, out_len):
     return near & (height < 0) & (height >= -out_len)
 
 
-def _mlc_setup(x, tris: TriangleSet, rel_eps, plane_eps, outside_tol):
+def _mlc_setup(x, tris: TriangleSet, rel_eps, plane_eps, outside_tol, published: bool = True):
     """Per point: the averaged directions of the published construction (normalized face mean
-    vectors) and of the fallback (unnormalized), the back-transform coefficients, and the
+    vectors) or of the fallback (unnormalized), the back-transform coefficients, and the
     on-cage coordinates."""
     c = tris.vertices.shape[0]
     dtype = tris.vertices.dtype
@@ -125,20 +125,19 @@ def _mlc_setup(x, tris: TriangleSet, rel_eps, plane_eps, outside_tol):
         inv_norm = safe_div(jnp.ones(c, dtype), safe_sqrt(jnp.sum(w_tilde * w_tilde, axis=0)))
         return (w_tilde * inv_norm[None, :]).T, inv_norm
 
-    w_pub, inv_pub = average(inv_mf)  # t_i = sum_{f ∋ i} m_f / |m_f| (Section 7.2)
-    w_fb, inv_fb = average(jnp.ones_like(inv_mf))  # sum_{f ∋ i} m_f
+    # t_i = sum_{f ∋ i} m_f / |m_f| (Section 7.2), or sum_{f ∋ i} m_f
+    face_scale = inv_mf if published else jnp.ones_like(inv_mf)
+    w, inv_norm = average(face_scale)
 
     weights_face = snap_to_cage(x, jnp.zeros(c, dtype), on_face, bary, tris, rel_eps)
     dist_sq = jnp.sum((tris.vertices - x[None, :]) ** 2, axis=1)
     snapped = jnp.any(on_face) | (jnp.min(dist_sq) <= (rel_eps * tris.diag) ** 2)
     dummy = dummy_directions(c, dtype)
     return {
-        "w_pub": jnp.where(snapped, dummy, w_pub),
-        "inv_pub": inv_pub,
-        "w_fb": jnp.where(snapped, dummy, w_fb),
-        "inv_fb": inv_fb,
+        "w": jnp.where(snapped, dummy, w),
+        "inv_norm": inv_norm,
         "coeff": coeff,
-        "inv_mf": inv_mf,
+        "face_scale": face_scale,
         "snapped": snapped,
         "ill": ill & ~snapped,
         "face_weights": weights_face,
@@ -167,11 +166,9 @@ def _back_transform(mu, inv_norm, coeff, face_scale, tris: TriangleSet):
     return safe_div(lam, total), total[:, 0] > 0
 
 
-def _stage_averaged(d, tris, dtype, config, *, published: bool):
-    w, inv = (d["w_pub"], d["inv_pub"]) if published else (d["w_fb"], d["inv_fb"])
-    mu, ok, steps = _solve(w, dtype, config)
-    face_scale = d["inv_mf"] if published else jnp.ones_like(d["inv_mf"])
-    lam, positive = _back_transform(mu, inv, d["coeff"], face_scale, tris)
+def _stage_averaged(d, tris, dtype, config):
+    mu, ok, steps = _solve(d["w"], dtype, config)
+    lam, positive = _back_transform(mu, d["inv_norm"], d["coeff"], d["face_scale"], tris)
     return lam, ok & positive & jnp.all(jnp.isfinite(lam), axis=1), steps
 
 
@@ -186,10 +183,12 @@ def _stage_vertices(d, tris, dtype, config):
     return lam, ok & jnp.all(jnp.isfinite(lam), axis=1), steps
 
 
-def _fallback(d, tris, dtype, config):
-    """Fallbacks for rows whose published coordinates do not exist: the unnormalized
+def _fallback(xs, tris, rel_eps, plane_eps, outside_tol, dtype, config):
+    """Fallbacks for points whose published coordinates do not exist: the unnormalized
     averaging, then (where that fails too) the vertex directions."""
-    lam, ok, steps = _stage_averaged(d, tris, dtype, config, published=False)
+    d = jax.vmap(lambda x: _mlc_setup(x, tris, rel_eps, plane_eps, outside_tol, published=False))(xs)
+    d["x"] = xs
+    lam, ok, steps = _stage_averaged(d, tris, dtype, config)
     lam_v, ok_v, steps_v = _stage_vertices(d, tris, dtype, config)
     level = jnp.where(ok, 1, 2).astype(jnp.int8)
     return jnp.where(ok[:, None], lam, lam_v), ok | ok_v, jnp.where(ok, steps, steps_v), level
@@ -221,15 +220,16 @@ def _on_failed(mask, fn, data, current, rows: int, rounds: int):
 def _mlc_block(xs, tris: TriangleSet, rel_eps, plane_eps, outside_tol, config):
     dtype = tris.vertices.dtype
     d = jax.vmap(lambda x: _mlc_setup(x, tris, rel_eps, plane_eps, outside_tol))(xs)
-    d["x"] = xs
     snapped = d["snapped"]
-    lam, ok, steps = _stage_averaged(d, tris, dtype, config, published=True)
+    lam, ok, steps = _stage_averaged(d, tris, dtype, config)
     ok = ok & ~d["ill"]
     b = xs.shape[0]
     rows = max(1, min(b, 32))
     state = (lam, ok, steps, jnp.zeros(b, jnp.int8))
-    state = _on_failed(~ok & ~snapped, lambda sub: _fallback(sub, tris, dtype, config), d, state,
-                       rows, -(-b // rows))  # fmt: skip
+    def fallback(sub):
+        return _fallback(sub, tris, rel_eps, plane_eps, outside_tol, dtype, config)
+
+    state = _on_failed(~ok & ~snapped, fallback, xs, state, rows, -(-b // rows))
     lam, ok, steps, fallback = state
     converged = snapped | ok
     solved = jnp.where(snapped[:, None], d["face_weights"], lam)
