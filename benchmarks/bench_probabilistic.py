@@ -46,7 +46,8 @@ def main():
     compile_s, warm, bindings = {}, dict.fromkeys(methods, float("inf")), {}
     for method in methods:
         start = time.perf_counter()
-        cj.bind(points[:chunk], cage, method=method, chunk_size=chunk, progress=False).weights.block_until_ready()
+        first = cj.bind(points[:chunk], cage, method=method, chunk_size=chunk, progress=False)
+        first.weights.block_until_ready()
         compile_s[method] = time.perf_counter() - start
     for _ in range(1 if args.smoke else args.repeat):  # interleaved: the load of a shared machine varies
         for method in methods:
@@ -62,7 +63,8 @@ def main():
         fallback = int(np.count_nonzero(np.asarray(b.extra["fallback"]))) if "fallback" in b.extra else 0
         rows.append({"method": method, "points": len(points), "compile_s": compile_s[method],
                      "compile_vs_mvc": compile_s[method] / compile_s["mvc"], "warm_s": warm[method],
-                     "us_per_point": 1e6 * warm[method] / len(points), "warm_vs_mvc": warm[method] / warm["mvc"],
+                     "us_per_point": 1e6 * warm[method] / len(points),
+                     "warm_vs_mvc": warm[method] / warm["mvc"],
                      "max_repro_err/diag": err, "min_weight": float(np.asarray(b.weights).min()),
                      "fallback_points": fallback})  # fmt: skip
     print_table(rows)

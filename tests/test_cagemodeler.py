@@ -105,10 +105,14 @@ def test_closed_forms_agree_where_cagemodeler_is_right(spot_data, method, key, o
     assert _error(spot_data["cm"][key][bad], mean, cage).min() > 1e-3
 
 
+QGC_XFAIL = (
+    "QGC on quad cages differs from CageModeler's Riemann-sum QGC by up to 1.6e-3 of the diagonal "
+    "(median 5e-4) at every Spot vertex: QGC is being reworked (issue 14, tri-quad QGC)"
+)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(reason="QGC on quad cages differs from CageModeler's Riemann-sum QGC by up to 1.6e-3 of the "
-                   "diagonal (median 5e-4) at every Spot vertex: QGC is being reworked (issue 14, tri-quad QGC); "
-                   "not an MEC/MLC matter", strict=False)  # fmt: skip
+@pytest.mark.xfail(reason=QGC_XFAIL, strict=False)
 def test_qgc_quad_cage_agrees(spot_data):
     y, _ = _deformed(spot_data, "qgc", quad=True)
     assert _error(y, spot_data["cm"]["quad_qgc"], spot_data["quad"]).max() < TOL
@@ -177,8 +181,8 @@ def test_mlc_published_coordinates_and_fallback_against_cagemodeler(spot_data):
     """The normalized averaging is ill-conditioned on Spot's cage (needle faces seen edge-on),
     so CageModeler's float64 evaluation is off by about 1e-7 of the diagonal at most vertices;
     cagejax's agrees with the long-double evaluation to 1e-9. Where CageModeler is right (within
-    5e-9 of long double: about 5% of the vertices) the two agree to 1e-8. Where the published coordinates do not exist
-    (or cannot be evaluated), cagejax's fallback keeps reproduction and positivity, flagged."""
+    5e-9 of long double: about 5% of the vertices) the two agree to 1e-8. Where the published
+    coordinates do not exist (or cannot be evaluated), cagejax's fallback keeps reproduction and positivity, flagged."""
     x, cage, deformed = spot_data["x"], spot_data["cage"], spot_data["deformed"]
     cm = spot_data["cm"]["mlc"]
     y, b = _deformed(spot_data, "mlc")

@@ -4,12 +4,12 @@ Compile time dominates: every call goes through one jitted function per method a
 a fixed number of points (`N`), padded.
 """
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import subprocess
 import sys
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import random_inside_box, random_inside_l
@@ -18,8 +18,7 @@ from scipy.optimize import minimize
 
 import cagejax as cj
 from cagejax import shapes
-from cagejax.coordinates import NewtonConfig, mec, mlc
-from cagejax.coordinates import OutsideCageError
+from cagejax.coordinates import NewtonConfig, OutsideCageError, mec, mlc
 
 # FORMULAS.md §13: MEC-1 on the triangulated cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
 MEC_CUBE_REF = [0.005490410027, 0.183797117424, 0.084709262254, 0.126003210296,
@@ -135,8 +134,10 @@ def _mlc_reference(x, v, tris, normalized=True):
             break
         step = -np.linalg.solve((w * (mu**2)[:, None]).T @ w, g)
         t = 1.0
-        while t > 1e-14 and (np.any(c + w @ (eta + t * step) <= 0)
-                             or -np.log(c + w @ (eta + t * step)).sum() > -np.log(s).sum() + 1e-4 * t * g @ step):  # fmt: skip
+        while t > 1e-14:
+            s_new = c + w @ (eta + t * step)
+            if np.all(s_new > 0) and -np.log(s_new).sum() <= -np.log(s).sum() + 1e-4 * t * g @ step:
+                break
             t *= 0.5
         eta = eta + t * step
     mu = 1 / (c + w @ eta)
@@ -247,6 +248,7 @@ def test_mlc_outside_is_flagged_or_valid():
             assert np.all(np.isnan(wi))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cage", [CUBE_Q, L_Q], ids=["cube", "l"])
 def test_mec_quads_bilinear_on_faces(cage):
     v, q = np.asarray(cage.vertices), np.asarray(cage.quads)
@@ -270,6 +272,7 @@ def test_mec_quads_bilinear_on_faces(cage):
     np.testing.assert_allclose(w[8 + len(v) : 12 + len(v)], ref, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_mec_polygon_faces():
     """A hexagonal prism with hexagon caps: polygon faces of arity 6 next to quads."""
     ang = np.arange(6) * np.pi / 3
@@ -290,6 +293,7 @@ def test_mec_polygon_faces():
     np.testing.assert_allclose(np.asarray(w)[0], ref, atol=1e-8)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fn", [mec, mlc], ids=["mec", "mlc"])
 def test_gradients_match_finite_differences(fn):
     """Through the implicit adjoint, w.r.t. the points and the cage vertices (reverse mode under
@@ -312,6 +316,7 @@ def test_gradients_finite_on_the_cage(fn):
     assert np.all(np.isfinite(jac))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["mec", "mlc"])
 def test_float32(method):
     v = jnp.asarray(L.vertices, jnp.float32)
@@ -328,6 +333,7 @@ def test_float32(method):
     np.testing.assert_allclose(w @ np.asarray(L.vertices), x, atol=1e-4 * L.diagonal())
 
 
+@pytest.mark.slow
 def test_mec_prior_eq19_by_default_and_scale_invariant_option():
     """Eq. (19) measures areas in the model's units, so scaling a cage whose vertices have
     different valences changes the coordinates; the "scale_invariant" prior does not."""
@@ -376,7 +382,7 @@ def test_mlc_published_coordinates_missing_falls_back_and_flags():
 def test_just_outside_a_face_behaves_like_on_it(method):
     """Points outside a face by 1e-13 .. 1e-10 diagonals (within `outside_tol`): the coordinates
     of their projection, as the other interpolating methods give to that accuracy."""
-    v, t = np.asarray(L.vertices), np.asarray(L.triangles)
+    v = np.asarray(L.vertices)
     diag = L.diagonal()
     targets = np.array([[2.0, 0.5, 0.5], [0.5, 0.5, 0.0], [1.0, 1.5, 0.5], [0.3, 1.7, 1.0]])  # on faces
     outward = np.array([[1.0, 0, 0], [0, 0, -1.0], [1.0, 0, 0], [0, 0, 1.0]])
@@ -426,6 +432,7 @@ def test_cli_reports_outside_points_in_one_line(tmp_path):
     assert out.read_bytes() == b"keep"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["mec", "mlc"])
 def test_bind_and_deform(method):
     x = _interior("l", 20, seed=9)
@@ -435,17 +442,21 @@ def test_bind_and_deform(method):
     assert cj.methods()[method].properties.positive
 
 
-def test_config_validation_and_info():
+def test_config_validation():
     with pytest.raises(cj.OptionError, match="shrink"):
         NewtonConfig(shrink=1.5)
     with pytest.raises(cj.OptionError, match="tol"):
         NewtonConfig(tol=-1.0)
     assert NewtonConfig().tolerance(np.float32) == pytest.approx(250 * np.finfo(np.float32).eps)
+    assert isinstance(NewtonConfig(), eqx.Module)
+    with pytest.raises(ValueError, match="faces"):
+        mec(np.zeros((1, 3)), CUBE.vertices, np.zeros((3, 2), int))
+
+
+@pytest.mark.slow
+def test_config_max_steps_reported_in_info():
     cfg = NewtonConfig(max_steps=1)
-    assert isinstance(cfg, eqx.Module)
     _, info = jax.jit(lambda p: mec(p, CUBE.vertices, CUBE.triangles, config=cfg, return_info=True))(
         np.array([[0.2, -0.1, 0.4]])
     )
     assert not bool(info["converged"][0]) and int(info["steps"][0]) == 1
-    with pytest.raises(ValueError, match="faces"):
-        mec(np.zeros((1, 3)), CUBE.vertices, np.zeros((3, 2), int))

@@ -4,8 +4,10 @@
 ``sum lambda_i v_i = x``. The dual is the convex ``F(xi) = log sum_i m_i exp(-xi . v~_i)``
 (``v~_i = (v_i - x) / diag``), minimised by damped Newton; ``lambda_i = m_i exp(-xi* . v~_i) / Z``.
 
-Prior (MEC-1; 3D analogue of Hormann & Sukumar's edge prior): per face
-``rho_f(x) = sum_k A(x, p_k, p_{k+1}) - A_f`` and ``m_i ∝ 1 / prod_{f ∋ i} rho_f(x)``. For a
+Prior (MEC-1, Eq. (19) of Ströter et al. 2024; 3D analogue of Hormann & Sukumar's edge prior):
+per face ``rho_f(x) = sum_k A(x, p_k, p_{k+1}) - A_f`` (areas in the model's units) and
+``m_i ∝ 1 / prod_{f ∋ i} rho_f(x)``; option ``prior="scale_invariant"`` measures the areas in
+units of ``diag^2 / 12`` instead. For a
 polygon, ``A_f`` is the norm of its vector area ``(1/2) sum_k p_k x p_{k+1}``, so
 ``rho_f >= |sum_k (x - p_k) x (x - p_{k+1})| / 2 - A_f = 0`` by the triangle inequality, with
 equality exactly on the closed face when the face is planar and convex (triangles, planar

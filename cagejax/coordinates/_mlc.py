@@ -20,7 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import ArrayLike, Float, Int
 
 from .._numerics import (
     angle_from_sin_cos,
@@ -43,7 +43,6 @@ from ._mec import (
 )
 from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame
 from ._newton import CONVERGED, NewtonConfig, map_batches, newton_batch
-
 
 # relative volume (in machine epsilons) below which a face's normalized mean vector is not evaluated
 ILL_CONDITIONED = 1e6
@@ -150,7 +149,9 @@ def _solve(w, dtype, config):
     def bound(eta, d, args):
         return _step_bound(eta, d, args, config.boundary_fraction)
 
-    eta, _, status, steps = newton_batch(_derivs, (w,), dtype, config, step_bound=bound, infeasible=_infeasible)
+    eta, _, status, steps = newton_batch(
+        _derivs, (w,), dtype, config, step_bound=bound, infeasible=_infeasible
+    )
     s = w.shape[1] + jnp.einsum("bcd,bd->bc", w, eta)
     positive = jnp.all(s > 0, axis=1)
     mu = 1.0 / jnp.where(positive[:, None], s, 1.0)
@@ -265,7 +266,12 @@ def mlc(
     ``t_i = sum_{f ∋ i} m_f`` (the origin is then inside for star-like visibility, since
     ``sum_f m_f = 0``); (2) the convex MLC of the cage vertices seen from the point. Both are
     positive and reproduce the point; `info["fallback"]` (and `bind`'s `extra["fallback"]`)
-    records `0` (published), `1` or `2` per point.
+    records `0` (published), `1` or `2` per point. The fallback is also used where the published
+    averaging cannot be evaluated in floating point: a face seen almost edge-on (relative volume
+    `|det| / (|e0||e1||e2|)` below `1e6` machine epsilons; needle-shaped cage faces are seen so
+    from everywhere) has a normalized mean vector that is a 0/0 limit, whose rounding gives
+    negative weights (CageModeler's output has them). In float32 that threshold (0.12) sends
+    most points to the fallback.
 
     **Arguments:**
 

@@ -64,7 +64,9 @@ class NewtonConfig(eqx.Module):
         if not 0 < self.shrink < 1:
             raise OptionError(f"NewtonConfig.shrink must be in (0, 1), got {self.shrink}")
         if not 0 < self.boundary_fraction < 1:
-            raise OptionError(f"NewtonConfig.boundary_fraction must be in (0, 1), got {self.boundary_fraction}")
+            raise OptionError(
+                f"NewtonConfig.boundary_fraction must be in (0, 1), got {self.boundary_fraction}"
+            )
 
     def tolerance(self, dtype) -> float:
         if self.tol is not None:
