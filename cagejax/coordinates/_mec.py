@@ -377,30 +377,23 @@ def distance_to_cage(points, vertices, triangles) -> np.ndarray:
 
 
 @jax.jit
-def _winding_block(x, tri):
-    e = tri[None, :, :, :] - x[:, None, None, :]  # (m, t, 3, 3)
-    length = jnp.linalg.norm(e, axis=-1)
-    a, b, c = e[..., 0, :], e[..., 1, :], e[..., 2, :]
-    la, lb, lc = length[..., 0], length[..., 1], length[..., 2]
-    det = jnp.sum(a * jnp.cross(b, c), axis=-1)
-    den = la * lb * lc + la * jnp.sum(b * c, -1) + lb * jnp.sum(a * c, -1) + lc * jnp.sum(a * b, -1)
-    return jnp.sum(jnp.arctan2(det, den), axis=1) / (2 * jnp.pi)  # Van Oosterom & Strackee
+def _winding(points, vertices, triangles):
+    def block(x):
+        e = vertices[None, :, :] - x[:, None, :]  # (m, c, 3): distances once per vertex
+        length = jnp.sqrt(jnp.sum(e * e, axis=2))
+        a, b, c = (e[:, triangles[:, k]] for k in range(3))  # (m, t, 3)
+        la, lb, lc = (length[:, triangles[:, k]] for k in range(3))
+        det = jnp.sum(a * jnp.cross(b, c), axis=-1)
+        den = la * lb * lc + la * jnp.sum(b * c, -1) + lb * jnp.sum(a * c, -1) + lc * jnp.sum(a * b, -1)
+        return jnp.sum(jnp.arctan2(det, den), axis=1) / (2 * jnp.pi)  # Van Oosterom & Strackee
+
+    return map_batches(block, points, max(1, 2**16 // max(1, triangles.shape[0])))
 
 
 def winding_numbers(points, vertices, triangles) -> np.ndarray:
     """Generalized winding number of the cage at each point (1 inside, 0 outside)."""
-    p = np.asarray(points)
-    tri = jnp.asarray(np.asarray(vertices)[np.asarray(triangles)])
-    p = p.astype(tri.dtype)
-    block = max(1, 2**16 // max(1, tri.shape[0]))
-    out = np.empty(len(p))
-    for start in range(0, len(p), block):
-        chunk = p[start : start + block]
-        m = len(chunk)
-        if m < block:
-            chunk = np.concatenate([chunk, np.repeat(chunk[:1], block - m, axis=0)])
-        out[start : start + m] = np.asarray(_winding_block(chunk, tri))[:m]
-    return out
+    v = jnp.asarray(vertices)
+    return np.asarray(_winding(jnp.asarray(points, v.dtype), v, jnp.asarray(triangles, jnp.int32)))
 
 
 def refuse_far_points(points, cage, candidates, outside_tol: float, method: str, region: str) -> None:

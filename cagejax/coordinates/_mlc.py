@@ -173,26 +173,22 @@ def _stage_averaged(d, tris, dtype, config):
     return lam, ok & positive & jnp.all(jnp.isfinite(lam), axis=1), steps
 
 
-def _stage_vertices(d, tris, dtype, config):
-    """Last resort: the convex MLC of the cage vertices seen from ``x`` (``w_i = u_i``,
-    ``lambda ∝ mu_i / d_i``); exists for every point inside the convex hull."""
-    e = tris.vertices[None, :, :] - d["x"][:, None, :]
-    inv_d = safe_div(jnp.ones(e.shape[:2], dtype), safe_sqrt(jnp.sum(e * e, axis=2)))
-    mu, ok, steps = _solve(e * inv_d[..., None], dtype, config)
-    lam = mu * inv_d
-    lam = safe_div(lam, jnp.sum(lam, axis=1, keepdims=True))
-    return lam, ok & jnp.all(jnp.isfinite(lam), axis=1), steps
-
-
 def _fallback(xs, tris, rel_eps, plane_eps, outside_tol, dtype, config):
     """Fallbacks for points whose published coordinates do not exist: the unnormalized
-    averaging, then (where that fails too) the vertex directions."""
+    averaging, else the vertex directions (both solved in one batched Newton solve)."""
     d = jax.vmap(lambda x: _mlc_setup(x, tris, rel_eps, plane_eps, outside_tol, published=False))(xs)
-    d["x"] = xs
-    lam, ok, steps = _stage_averaged(d, tris, dtype, config)
-    lam_v, ok_v, steps_v = _stage_vertices(d, tris, dtype, config)
-    level = jnp.where(ok, 1, 2).astype(jnp.int8)
-    return jnp.where(ok[:, None], lam, lam_v), ok | ok_v, jnp.where(ok, steps, steps_v), level
+    e = tris.vertices[None, :, :] - xs[:, None, :]
+    inv_d = safe_div(jnp.ones(e.shape[:2], dtype), safe_sqrt(jnp.sum(e * e, axis=2)))
+    n = xs.shape[0]
+    mu, ok, steps = _solve(jnp.concatenate([d["w"], e * inv_d[..., None]]), dtype, config)
+    lam, positive = _back_transform(mu[:n], d["inv_norm"], d["coeff"], d["face_scale"], tris)
+    ok_avg = ok[:n] & positive & jnp.all(jnp.isfinite(lam), axis=1)
+    lam_v = mu[n:] * inv_d  # the convex MLC of the vertices: lambda ∝ mu_i / d_i
+    lam_v = safe_div(lam_v, jnp.sum(lam_v, axis=1, keepdims=True))
+    ok_v = ok[n:] & jnp.all(jnp.isfinite(lam_v), axis=1)
+    level = jnp.where(ok_avg, 1, 2).astype(jnp.int8)
+    return (jnp.where(ok_avg[:, None], lam, lam_v), ok_avg | ok_v, jnp.where(ok_avg, steps[:n], steps[n:]),
+            level)  # fmt: skip
 
 
 def _on_failed(mask, fn, data, current, rows: int, rounds: int):
