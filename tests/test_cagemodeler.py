@@ -182,7 +182,8 @@ def test_mlc_published_coordinates_and_fallback_against_cagemodeler(spot_data):
     so CageModeler's float64 evaluation is off by about 1e-7 of the diagonal at most vertices;
     cagejax's agrees with the long-double evaluation to 1e-9. Where CageModeler is right (within
     5e-9 of long double: about 5% of the vertices) the two agree to 1e-8. Where the published
-    coordinates do not exist (or cannot be evaluated), cagejax's fallback keeps reproduction and positivity, flagged."""
+    coordinates do not exist (or cannot be evaluated), cagejax's fallback keeps reproduction
+    and positivity, flagged."""
     x, cage, deformed = spot_data["x"], spot_data["cage"], spot_data["deformed"]
     cm = spot_data["cm"]["mlc"]
     y, b = _deformed(spot_data, "mlc")
