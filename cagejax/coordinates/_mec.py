@@ -376,24 +376,17 @@ def distance_to_cage(points, vertices, triangles) -> np.ndarray:
     return out
 
 
-@jax.jit
-def _winding(points, vertices, triangles):
-    def block(x):
-        e = vertices[None, :, :] - x[:, None, :]  # (m, c, 3): distances once per vertex
-        length = jnp.sqrt(jnp.sum(e * e, axis=2))
-        a, b, c = (e[:, triangles[:, k]] for k in range(3))  # (m, t, 3)
-        la, lb, lc = (length[:, triangles[:, k]] for k in range(3))
-        det = jnp.sum(a * jnp.cross(b, c), axis=-1)
-        den = la * lb * lc + la * jnp.sum(b * c, -1) + lb * jnp.sum(a * c, -1) + lc * jnp.sum(a * b, -1)
-        return jnp.sum(jnp.arctan2(det, den), axis=1) / (2 * jnp.pi)  # Van Oosterom & Strackee
-
-    return map_batches(block, points, max(1, 2**16 // max(1, triangles.shape[0])))
-
-
 def winding_numbers(points, vertices, triangles) -> np.ndarray:
-    """Generalized winding number of the cage at each point (1 inside, 0 outside)."""
-    v = jnp.asarray(vertices)
-    return np.asarray(_winding(jnp.asarray(points, v.dtype), v, jnp.asarray(triangles, jnp.int32)))
+    """Generalized winding number of the cage at each point (1 inside, 0 outside; libigl's exact
+    sum of solid angles, float64)."""
+    import igl
+
+    p = np.ascontiguousarray(np.asarray(points, np.float64))
+    if len(p) == 0:
+        return np.zeros(0)
+    v = np.ascontiguousarray(np.asarray(vertices, np.float64))
+    t = np.ascontiguousarray(np.asarray(triangles, np.int64))
+    return np.asarray(igl.winding_number(v, t, p), np.float64).reshape(-1)
 
 
 def refuse_far_points(points, cage, candidates, outside_tol: float, method: str, region: str) -> None:
