@@ -22,6 +22,36 @@ model 5e-3, cage 2e-2 within 100x the bind time, twice that with noise or outlie
 
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
+
+Measured on a 2-core machine shared with other jobs (load about 20; MVC bind warm: Spot 2.55 s,
+bar 1.02 s; the robust rows used an earlier robust scale of 3x the median residual, the default
+is now 10x: Spot with outliers and `robust=True` then gave cage 0.136, model 0.0111):
+
+    model  target    method                         cold s  s      x bind  cage     model err  goal
+    -----  --------  -----------------------------  ------  -----  ------  -------  ---------  -------------------
+    spot   clean     descent adam, 25 of 500 steps  287.2   5745   2253    0.2344   0.04641    no (projected time)
+    spot   clean     scan (defaults)                181.4   25.22  9.889   0.02821  0.007116   no
+    spot   noise     scan (defaults)                27.03   23.29  9.132   0.02657  0.00738    yes
+    spot   outliers  scan (defaults)                27.05   29.37  11.52   0.3597   0.1465     no
+    spot   outliers  scan robust=True               134     10.69  4.192   0.1905   0.04373    no
+    spot   outliers  scan robust='trimmed'          114.7   39.09  15.33   0.1425   0.05797    no
+    spot   noise     scan robust=True               24.67   11.88  4.656   0.1975   0.01896    no
+    spot   partial   scan (defaults)                93.48   10.93  4.287   0.5151   0.2813     no
+    spot   partial   scan one_sided=True            95.9    26.92  10.55   0.2669   0.1535     no
+    spot   clean     scan, last stage plane=10      26.37   16.21  6.355   0.02668  0.007387   no
+    bar    clean     descent adam, 25 of 500 steps  167.1   3342   3289    0.2452   0.05306    no (projected time)
+    bar    clean     scan (defaults)                164.8   8.5    8.367   0.1308   0.0117     no
+    bar    noise     scan (defaults)                13.42   8.613  8.479   0.1439   0.01104    no
+    bar    outliers  scan (defaults)                8.051   8.816  8.679   0.9186   0.1792     no
+    bar    outliers  scan robust=True               182     17.18  16.91   0.1747   0.06961    no
+    bar    outliers  scan robust='trimmed'          163.8   5.338  5.254   0.1622   0.06765    no
+    bar    noise     scan robust=True               3.074   2.687  2.645   0.1799   0.06403    no
+    bar    partial   scan (defaults)                145.4   3.766  3.707   0.5761   0.4509     no
+    bar    partial   scan one_sided=True            117.7   2.909  2.864   0.2003   0.05765    no
+    bar    clean     scan, last stage plane=10      7.944   8.284  8.155   0.119    0.01222    no
+
+    nearest neighbours both ways: Spot 11714 x 5000 KD-tree 0.11 s, dense JAX 9.2 s (84x);
+    bar 9218 x 5000 KD-tree 0.041 s, dense JAX 7.9 s (194x)
 """
 
 from __future__ import annotations
