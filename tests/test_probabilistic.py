@@ -163,7 +163,7 @@ def _interior(name, n, seed=0, margin=0.02):
 
 
 @pytest.mark.parametrize("method", ["mec", "mlc"])
-@pytest.mark.parametrize("name", ["cube", "l"])
+@pytest.mark.parametrize("name", ["cube", pytest.param("l", marks=pytest.mark.slow)])
 def test_reproduction_partition_positivity_and_reference(method, name):
     cage = {"cube": CUBE, "l": L}[name]
     x = _interior(name, N, seed=1)
