@@ -8,18 +8,19 @@ from the same run. Goals (issue 14): MEC at most 2.5x and MLC at most 4x MVC's w
 
     python benchmarks/bench_probabilistic.py [--smoke] [--float32] [--points N] [--repeat R]
 
-Recorded 2026-12-15, float64, 2 shared CPU cores under heavy load (ratios vary by about 20%
-from run to run), 26,000 points, compile = first chunk of 8192:
+Recorded 2026-12-15, float64, 2 shared CPU cores under load (ratios vary by about 20% from run
+to run), 26,000 points, compile = first chunk of 8192, host-side checks included:
 
     method  compile_s  compile_vs_mvc  warm_s  warm_vs_mvc  max_repro_err/diag  fallback_points
-    mvc     13.92      1               2.703   1            3.9e-16             0
-    mec     14.85      1.07            6.676   2.47         9.7e-11             0
-    mlc     41.29      2.97            15.19   5.62         1.9e-11             54
+    mvc     6.028      1               1.137   1            3.9e-16             0
+    mec     6.523      1.08            2.581   2.27         9.7e-11             0
+    mlc     15.72      2.61            4.352   3.83         1.9e-11             54
 
 The same script on the previous implementation (optimistix per-point Newton, unnormalized MLC
 averaging), in a run of its own: mec 10.2x and mlc 10.5x MVC warm, compile 2.1x and 2.8x MVC.
 MLC's remaining cost is mostly the two dense (3t x c) incidence products per point (averaging
-and back-transform) and the host-side winding-number check (about 1.5x an MVC bind).
+and back-transform); its host-side inside check (libigl winding numbers) costs about 0.4x an
+MVC bind.
 """
 
 from __future__ import annotations
