@@ -15,27 +15,30 @@ On Spot (2930 vertices, 120-vertex cage; `--smoke`: a 400-vertex subset):
 
 Timings on a shared machine are noisy: compare the ratios within one run.
 
-Recorded 2026-12-15 on the shared 2-core dev machine (heavily loaded: ~10% of a core for this
-process, so single numbers are noise-dominated; the deform table was not yet interleaved), float64,
-`--frames 24`:
+Recorded 2026-12-15 on the shared 2-core dev machine (heavily loaded, so single numbers are
+noisy; the deform rows come from interleaved rounds), float64, `--frames 24`:
 
     2930 points, 687 in the blend zone
-    task                                  x1_ms   x8_ms  x1_vs_mvc
-    deform: single MVC                    15.98   23.17  1
-    deform: single Green                  20.17   39.79  1.262
-    deform: multicage GC head + MVC body  0.4695  1.579  0.02938
+    task                                  x1_ms   x8_ms   x1_vs_mvc
+    deform: single MVC                    0.4295  0.8925  1
+    deform: single Green                  0.9528  2.563   2.219
+    deform: multicage GC head + MVC body  0.7431  1.565   1.73
     method  frames  animate_ms  loop_of_deform_ms  ratio
-    mvc     24      3.58        16.88              0.2121
-    green   24      17.84       57.03              0.3128
+    mvc     24      3.72        21.91              0.1698
+    green   24      16.25       49.66              0.3273
+
+and, from an earlier run of the same script (before interleaving):
+
     method  pose_ms   deform_ms  ratio
     mvc     0.9859    3.975      0.248
     green   3.54e+04  0.7208     4.911e+04
 
-The single-MVC deform row (16 ms for a 2930 x 120 product) is load noise; the animation and
-skeleton rows are the meaningful ratios: 24 frames in one vmap take 0.2-0.3x a loop of 24
-jitted `deform` calls, the linear skeleton fit costs about one `deform`, and the
-Levenberg-Marquardt fit through Green posing is slow on the full model (35 s per pose: a dense
-8790 x 360 Jacobian per step and a 360 x 360 Hessian for the implicit derivative).
+The multicage poses for 1.7x a single-cage MVC deform (three sub-bindings and the blend), 24
+animation frames in one vmap take 0.17-0.33x a loop of 24 jitted `deform` calls, the linear
+skeleton fit is of the order of one `deform` (the 0.25 ratio is load noise: the pose includes a
+deform), and the Levenberg-Marquardt fit through Green posing is slow on the full model (35 s
+per pose: a dense 8790 x 360 Jacobian per step and a 360 x 360 Hessian for the implicit
+derivative).
 """
 
 from __future__ import annotations
