@@ -6,6 +6,7 @@ from conftest import inside_mask, random_inside_l
 from jax.test_util import check_grads
 
 import cagejax as cj
+from cagejax import shapes
 from cagejax.coordinates import green, green_deform
 from cagejax.coordinates._green import unit_normals
 
@@ -166,3 +167,61 @@ def test_scale_invariance_and_float32(l_prism):
     assert p32.dtype == jnp.float32
     np.testing.assert_allclose(p32, phi, atol=2e-4)
     np.testing.assert_allclose(s32, psi, atol=2e-4)
+
+
+@pytest.mark.parametrize("name", ["box", pytest.param("spot", marks=pytest.mark.slow)])
+def test_every_face_edge_vertex_on_and_off_the_cage(name):
+    """Face centroids, edge midpoints and vertices, on the cage and 1e-10..1e-4 diag off it:
+    inside (and on it) reproduction and sum phi = 1; outside 0 and 0, or x and 1 with
+    `exterior`; on the cage, the limit of the values 1e-7 diag inside."""
+    from _cage_positions import cage_positions, rounding_bound
+
+    cage = shapes.box(divisions=(2, 2, 2)) if name == "box" else shapes.spot()[1]
+    x, kind, offset, inside = cage_positions(cage, per_kind=None if name == "box" else 40)
+    v, t = np.asarray(cage.vertices), np.asarray(cage.all_triangles)
+    n = np.asarray(unit_normals(jnp.asarray(v), jnp.asarray(t)))
+    bound = rounding_bound(offset, 1e2 if name == "box" else 1e3)
+    for exterior in (False, True):
+        phi, psi = (np.asarray(a) for a in green(x, v, t, exterior=exterior))
+        assert np.all(np.isfinite(phi)) and np.all(np.isfinite(psi))
+        target = inside | exterior
+        assert np.all(np.abs(phi.sum(1) - target) <= bound)
+        err = np.abs(phi @ v + psi @ n - np.where(target[:, None], x, 0.0)).max(1)
+        assert np.all(err <= bound * cage.diagonal()), exterior
+    on, near = offset == 0, (offset == -1e-7) & inside
+    assert near.sum() == on.sum() and set(kind[on]) == {"face", "edge", "vertex"}
+    np.testing.assert_allclose(phi[on], phi[near], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(psi[on], psi[near], rtol=0, atol=1e-5)
+
+
+def test_bind_gradients_on_edges_and_vertices():
+    """Gradients in the points and the rest cage at an edge midpoint and a vertex of a
+    subdivided box (finite), and 1e-4 diag inside them (equal to central differences)."""
+    cage = shapes.box(divisions=(2, 2, 2))
+    v, t = np.asarray(cage.vertices), np.asarray(cage.all_triangles)
+    x0 = np.array([[1.0, 0.5, 1.0], [1.0, 1.0, 1.0], [0.5, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    x = np.concatenate([x0, x0 * (1 - 1e-4 * cage.diagonal())])
+    rng = np.random.default_rng(7)
+    wp, ws = rng.normal(size=(len(x), len(v))), rng.normal(size=(len(x), len(t)))
+
+    def loss(p, c):
+        phi, psi = green(p, c, t)
+        return jnp.sum(phi * wp) + jnp.sum(psi * ws)
+
+    grad, value = jax.jit(jax.grad(loss, argnums=(0, 1))), jax.jit(loss)
+    gx, gv = (np.asarray(g) for g in grad(x, v))
+    assert np.all(np.isfinite(gx)) and np.all(np.isfinite(gv))
+    step, smooth = 1e-6, np.arange(len(x)) >= len(x0)
+    dx = rng.normal(size=x.shape) * smooth[:, None]
+    dv = rng.normal(size=v.shape)
+    fd_x = (value(x + step * dx, v) - value(x - step * dx, v)) / (2 * step)
+    np.testing.assert_allclose(np.sum(gx * dx), fd_x, rtol=1e-6)
+    xs = x[smooth]
+
+    def loss_cage(c):
+        phi, psi = green(xs, c, t)
+        return jnp.sum(phi * wp[smooth]) + jnp.sum(psi * ws[smooth])
+
+    g_cage = np.asarray(jax.grad(loss_cage)(v))
+    fd_v = (loss_cage(v + step * dv) - loss_cage(v - step * dv)) / (2 * step)
+    np.testing.assert_allclose(np.sum(g_cage * dv), fd_v, rtol=1e-6)

@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _cage_positions import cage_positions, rounding_bound
 from conftest import random_inside_box, random_inside_l
 from jax.test_util import check_grads
 
@@ -246,7 +247,7 @@ def test_bind_deform_batched_float32_and_errors(l_prism):
     x = random_inside_l(rng, N_POINTS, margin=0.2)
     b = cj.bind(x, l_prism, method="somigliana", dtype="float32")
     c, t = l_prism.n_vertices, l_prism.triangles.shape[0]
-    assert b.extra["T"].shape == (N_POINTS, c, 3, 3) and b.extra["K"].shape == (N_POINTS, t, 3, 3)
+    assert b.extra["T"].shape == (N_POINTS, c, 3, 3) and b.extra["KN"].shape == (N_POINTS, t, 3)
     assert b.extra["T"].dtype == jnp.float32
     np.testing.assert_allclose(b.weights.sum(1), 1.0, atol=1e-5)  # weights: the GC phi = tr(T) / 3
     np.testing.assert_allclose(b.weights, np.trace(b.extra["T"], axis1=2, axis2=3) / 3, atol=1e-5)
@@ -322,3 +323,62 @@ def test_bind_gradients_wrt_points(cube):
     fd = (value(inside + step * d) - value(inside - step * d)) / (2 * step)
     np.testing.assert_allclose(np.sum(grad(inside) * d), fd, rtol=1e-7)
     assert np.all(np.isfinite(grad(CUBE_POINTS)))  # on a face, an edge, a vertex
+
+
+def _position_cage(name):
+    return shapes.box(divisions=(2, 2, 2)) if name == "box" else shapes.spot()[1]
+
+
+@pytest.mark.parametrize("name", ["box", pytest.param("spot", marks=pytest.mark.slow)])
+def test_every_face_edge_vertex_on_and_off_the_cage(name):
+    """Face centroids, edge midpoints and vertices, on the cage and 1e-10..1e-4 diag off it on
+    either side: inside, sum T = I and the rest pose maps each point to itself (both variants);
+    outside, sum T = 0 and sum T v + tau0 sum K n = 0 (Somigliana identity, free term 0); on
+    the cage, the limit of the values 1e-7 diag inside. Spot's edges used to map up to 0.15
+    diag away (the free term at an edge is a full matrix)."""
+    cage = _position_cage(name)
+    x, kind, offset, inside = cage_positions(cage, per_kind=None if name == "box" else 40)
+    v, t = np.asarray(cage.vertices), np.asarray(cage.all_triangles)
+    diag = cage.diagonal()
+    t_vertex, k_face = (np.asarray(a) for a in somigliana(x, v, t, nu=NU))
+    assert np.all(np.isfinite(t_vertex)) and np.all(np.isfinite(k_face))
+    bound = rounding_bound(offset, 1e2 if name == "box" else 1e3)
+    pou = t_vertex.sum(1) - np.where(inside, 1.0, 0.0)[:, None, None] * np.eye(3)
+    assert np.all(np.abs(pou).max(axis=(1, 2)) <= bound)
+    tau0 = 2 * (1 + NU) / (1 - 2 * NU)
+    n = np.asarray(unit_normals(jnp.asarray(v), jnp.asarray(t)))
+    rec = np.einsum("ncab,cb->na", t_vertex, v) + tau0 * np.einsum("ntab,tb->na", k_face, n)
+    assert np.all(np.abs(rec - np.where(inside[:, None], x, 0.0)).max(1) <= bound * diag)
+    for variant in ("global", "local"):
+        rest = np.asarray(somigliana_deform(t_vertex, k_face, v, v, t, nu=NU, variant=variant))
+        assert np.all(np.abs(rest - x)[inside].max(1) <= bound[inside] * diag), variant
+    on = offset == 0
+    near = (offset == -1e-7) & inside
+    assert near.sum() == on.sum()  # -1e-7: inward, at every position
+    np.testing.assert_allclose(t_vertex[on], t_vertex[near], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(k_face[on], k_face[near], rtol=0, atol=1e-5)
+    assert set(kind[on]) == {"face", "edge", "vertex"}
+
+
+def test_binding_stores_k_times_normal(l_prism, l_coords):
+    """A binding stores ``K_f n_f`` (a third of ``K``): its pose equals the full-``K`` pose to
+    rounding, in every variant; float32 storage of a float64 bind poses to 1e-6 diag."""
+    x, t_vertex, k_face = l_coords
+    v, t = np.asarray(l_prism.vertices), l_prism.triangles
+    b = cj.bind(x, l_prism, method="somigliana", nu=NU)
+    n = np.asarray(unit_normals(jnp.asarray(v), jnp.asarray(t)))
+    np.testing.assert_allclose(b.extra["T"], t_vertex, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(b.extra["KN"], np.einsum("ntab,tb->nta", k_face, n), rtol=0, atol=1e-14)
+    b32 = cj.bind(x, l_prism, method="somigliana", nu=NU, dtype="float32")
+    rng = np.random.default_rng(8)
+    deformed = v + 0.15 * rng.normal(size=v.shape)
+    for variant, blend, bulging in VARIANTS:
+        kw = {"nu": NU, "variant": variant, "blend": blend, "bulging": bulging}
+        ref = somigliana_deform(t_vertex, k_face, v, deformed, t, **kw)
+        out = somigliana_deform(b.extra["T"], b.extra["KN"], v, deformed, t, **kw)
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12 * l_prism.diagonal())
+        out32 = somigliana_deform(b32.extra["T"], b32.extra["KN"], v, deformed, t, **kw)
+        assert out32.dtype == jnp.float64  # float32 GEMMs, float64 cage quantities and result
+        np.testing.assert_allclose(out32, ref, rtol=0, atol=1e-6 * l_prism.diagonal())
+    with pytest.raises(ValueError, match="k_face"):
+        somigliana_deform(t_vertex, k_face[..., 0, :2], v, deformed, t)

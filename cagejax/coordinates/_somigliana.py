@@ -203,12 +203,13 @@ def _hessians(y, faces, g):
     return jnp.stack([jnp.stack([jnp.stack(row, axis=-1) for row in hm]) for hm in hess])
 
 
-def _sc_point(x, faces, g, incidence, diag, rel_eps, nu):
+def _sc_point(x, faces, g, incidence, diag, rel_eps, nu, full_k=True):
     """``(phi, T, K)`` at one point. On the cage (within ``rel_eps * diag``) the limit from inside:
     the singular terms take their exact on-face / on-edge / on-vertex values (`cage_contact`),
     which leaves the double-layer part of ``T`` off by its jump ``(I - C(x)) Gamma_i(x)`` with a
     free term ``C(x)`` that is a full matrix at edges and corners (FORMULAS.md §7.1). The
-    interior limit has ``sum_i T_i = I``, so the jump is ``(I - sum_j T_j) Gamma_i(x)``."""
+    interior limit has ``sum_i T_i = I``, so the jump is ``(I - sum_j T_j) Gamma_i(x)``.
+    Without ``full_k`` the face blocks are returned as ``K_t n_t`` (``(t, 3)``, all posing needs)."""
     e = tuple(vsub(p, x) for p in faces.corners)
     contact = cage_contact(e, faces, diag, rel_eps)
     grads, factors, (phi_t, psi, h) = _face_derivatives(x, faces, g, contact)
@@ -217,7 +218,11 @@ def _sc_point(x, faces, g, incidence, diag, rel_eps, nu):
     c1 = (1.0 - 2.0 * nu) / (2.0 * (1.0 - nu))
     c2 = 1.0 / (2.0 * (1.0 - nu))
     # 3x3 blocks as 9 SoA components (row-major), faces on the minor axis
-    k_comp = [(psi if i == j else 0.0) - c2 * hess[0][i][j] for i in range(3) for j in range(3)]
+    if full_k:
+        k_comp = [(psi if i == j else 0.0) - c2 * hess[0][i][j] for i in range(3) for j in range(3)]
+        k_mat = jnp.stack(k_comp, axis=-1).reshape(-1, 3, 3)
+    else:  # K n = psi n - H(psibar) n / (2 (1 - nu))
+        k_mat = jnp.stack([psi * n[i] - c2 * vdot(hess[0][i], n) for i in range(3)], axis=-1)
     t_comp = []
     for k in range(3):
         gk = grads[k + 1]
@@ -225,7 +230,6 @@ def _sc_point(x, faces, g, incidence, diag, rel_eps, nu):
             (phi_t[k] if i == j else 0.0) + c1 * (n[i] * gk[j] - gk[i] * n[j]) + c2 * h * hess[k + 1][i][j]
             for i in range(3) for j in range(3)
         ])  # fmt: skip
-    k_mat = jnp.stack(k_comp, axis=-1).reshape(-1, 3, 3)
     blocks = jnp.stack([jnp.concatenate([t_comp[k][c] for k in range(3)]) for c in range(9)])  # (9, 3t)
     t_flat = blocks @ incidence  # (9, c)
     jump = jnp.eye(3, dtype=t_flat.dtype).reshape(9) - jnp.sum(t_flat, axis=1)
@@ -267,7 +271,7 @@ def somigliana(
     return t_vertex, k_face
 
 
-def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size):
+def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size, full_k=True):
     nu = check_nu(nu)
     points = jnp.asarray(points)
     cage_vertices = jnp.asarray(cage_vertices)
@@ -284,7 +288,7 @@ def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size):
     rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
 
     def kernel(x):
-        return _sc_point(x, faces, g, incidence, diag, rel_eps, nu)
+        return _sc_point(x, faces, g, incidence, diag, rel_eps, nu, full_k)
 
     return map_points(kernel, points, batch_size=batch_size, work_per_point=8 * triangles.shape[0])
 
@@ -380,7 +384,7 @@ def _swept_volumes(registered, deformed, triangles):
 
 def somigliana_deform(
     t_vertex: Float[ArrayLike, "n c 3 3"],
-    k_face: Float[ArrayLike, "n t 3 3"],
+    k_face: Float[ArrayLike, "n t 3 3"] | Float[ArrayLike, "n t 3"],
     rest_vertices: Float[ArrayLike, "c 3"],
     deformed_vertices: Float[ArrayLike, "c 3"],
     triangles: Int[ArrayLike, "t 3"],
@@ -407,6 +411,12 @@ def somigliana_deform(
       the volume swept between the similarity-registered rest face and the deformed face and
       ``V_0 = s^3`` times the rest cage volume (scale invariant). 0 disables it.
 
+    `k_face` is either the blocks ``K_f`` `(n, t, 3, 3)` or their products ``K_f n_f`` with the
+    rest normals `(n, t, 3)` (what a binding stores: the tractions are along ``R_f n_f``, so the
+    pose needs nothing else). The pose is two GEMMs of the stored blocks against per-pose
+    weights, in the blocks' dtype (float32 storage gives float32 GEMMs; the registration,
+    rotations and tractions are computed in the cage's dtype).
+
     Jit-able and differentiable in `deformed_vertices` (the rotation's derivative is implicit).
     """
     nu = check_nu(nu)
@@ -414,10 +424,13 @@ def somigliana_deform(
         raise ValueError(f"variant must be 'global' or 'local', got {variant!r}")
     t_vertex, k_face = jnp.asarray(t_vertex), jnp.asarray(k_face)
     deformed = jnp.asarray(deformed_vertices)
-    dtype = jnp.result_type(t_vertex.dtype, deformed.dtype)
+    dtype = floating_dtype(t_vertex, deformed)  # the per-pose cage quantities and the result
+    storage = floating_dtype(t_vertex)  # the GEMMs read the stored blocks as they are
+    if k_face.ndim not in (3, 4) or k_face.shape[-1] != 3 or (k_face.ndim == 4 and k_face.shape[-2] != 3):
+        raise ValueError(f"k_face must have shape (n, t, 3, 3) or (n, t, 3), got {k_face.shape}")
     rest = jnp.asarray(rest_vertices).astype(dtype)
     deformed = deformed.astype(dtype)
-    t_vertex, k_face = t_vertex.astype(dtype), k_face.astype(dtype)
+    t_vertex, k_face = t_vertex.astype(storage), k_face.astype(storage)
     triangles = jnp.asarray(triangles, dtype=jnp.int32)
     blend = float(blend) if variant == "local" else 0.0
 
@@ -455,15 +468,25 @@ def somigliana_deform(
     # Per-point work: x'_a = sum_{i,b,d} T_i[b, d] W_i[b, d, a] + sum_f K_f[b, d] W_f[b, d, a] is
     # one GEMM of the stored blocks, contiguous as (n, 9 c) and (n, 9 t), with per-cage weights W
     # (a vmap over deformed cages batches W into the GEMM's columns: the blocks are read once).
+    # With K_f n_f stored instead of K_f, the face GEMM is (n, 3 t) @ (3 t, 3): the tractions are
+    # tau_f R_f n_f, so only K_f n_f is ever used. The weights take the storage dtype.
     n_points = t_vertex.shape[0]
     t_flat = t_vertex.reshape(n_points, -1)
     k_flat = k_face.reshape(n_points, -1)
+    kn = k_face.ndim == 3
+
+    def gemm(blocks, w):
+        return (blocks @ w.astype(storage)).astype(dtype)
+
     if blend == 0.0:
         # x' = R [sum_i T_i R^T v'_i + sum_f K_f R^T tau_f]
         local_v = deformed @ r  # rows R^T v'_i
         w_t = jnp.einsum("cd,ab->cbda", local_v, r).reshape(-1, 3)
-        w_k = jnp.einsum("td,ab->tbda", load, r).reshape(-1, 3)
-        return t_flat @ w_t + k_flat @ w_k
+        if kn:
+            w_k = jnp.einsum("t,ab->tba", tau, r).reshape(-1, 3)
+        else:
+            w_k = jnp.einsum("td,ab->tbda", load, r).reshape(-1, 3)
+        return gemm(t_flat, w_t) + gemm(k_flat, w_k)
 
     skew = _cayley(jnp.einsum("ba,tbc->tac", r, r_face))
     adjacency = jnp.sum(jax.nn.one_hot(triangles, rest.shape[0], dtype=dtype), axis=1)  # (t, c)
@@ -474,8 +497,12 @@ def somigliana_deform(
     # columns 0..2: sum_i R_i T_i R_i^T v'_i; columns 3..11: M = sum_i R_i T_i R_i^T (row-major)
     w_rhs = jnp.einsum("cab,cd->cbda", r_vertex, local_v).reshape(-1, 3)
     w_mat = jnp.einsum("cab,ced->cbdae", r_vertex, r_vertex).reshape(-1, 9)
-    out = t_flat @ jnp.concatenate([w_rhs, w_mat], axis=1)
-    rhs = out[:, :3] + k_flat @ jnp.einsum("tab,td->tbda", r_face, load).reshape(-1, 3)
+    out = gemm(t_flat, jnp.concatenate([w_rhs, w_mat], axis=1))
+    if kn:
+        w_k = jnp.einsum("tab,t->tba", r_face, tau).reshape(-1, 3)
+    else:
+        w_k = jnp.einsum("tab,td->tbda", r_face, load).reshape(-1, 3)
+    rhs = out[:, :3] + gemm(k_flat, w_k)
     return _solve3(out[:, 3:].reshape(n_points, 3, 3), rhs)
 
 
@@ -503,14 +530,17 @@ def _compute(points, cage, *, nu=0.3, variant="global", blend=1.0, bulging=0.0, 
     check_nu(nu)
     if variant not in ("global", "local"):
         raise ValueError(f"variant must be 'global' or 'local', got {variant!r}")
-    phi, t_vertex, k_face = _somigliana_all(points, cage.vertices, cage.all_triangles, nu, eps, batch_size)
-    return {"weights": phi, "T": t_vertex, "K": k_face}
+    phi, t_vertex, k_n = _somigliana_all(
+        points, cage.vertices, cage.all_triangles, nu, eps, batch_size, full_k=False
+    )
+    return {"weights": phi, "T": t_vertex, "KN": k_n}
 
 
 def _pose(binding, deformed_vertices):
     o = binding.options_dict
+    k = binding.extra["KN"] if "KN" in binding.extra else binding.extra["K"]  # "K": older bindings
     return somigliana_deform(
-        binding.extra["T"], binding.extra["K"], binding.cage.vertices, deformed_vertices,
+        binding.extra["T"], k, binding.cage.vertices, deformed_vertices,
         binding.cage.all_triangles, nu=o["nu"], variant=o["variant"], blend=o["blend"], bulging=o["bulging"],
     )  # fmt: skip
 
