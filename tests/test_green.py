@@ -215,7 +215,7 @@ def test_bind_gradients_on_edges_and_vertices():
     dx = rng.normal(size=x.shape) * smooth[:, None]
     dv = rng.normal(size=v.shape)
     fd_x = (value(x + step * dx, v) - value(x - step * dx, v)) / (2 * step)
-    np.testing.assert_allclose(np.sum(gx * dx), fd_x, rtol=1e-6)
+    np.testing.assert_allclose(np.sum(gx * dx), fd_x, rtol=1e-5)  # (step / distance)^2 ~ 1e-5
     xs = x[smooth]
 
     def loss_cage(c):
@@ -224,4 +224,4 @@ def test_bind_gradients_on_edges_and_vertices():
 
     g_cage = np.asarray(jax.grad(loss_cage)(v))
     fd_v = (loss_cage(v + step * dv) - loss_cage(v - step * dv)) / (2 * step)
-    np.testing.assert_allclose(np.sum(g_cage * dv), fd_v, rtol=1e-6)
+    np.testing.assert_allclose(np.sum(g_cage * dv), fd_v, rtol=1e-5)

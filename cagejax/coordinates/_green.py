@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._chunk import map_points
+from .._chunk import default_batch_size, map_points
 from .._numerics import (
     angle_from_sin_cos,
     bbox_diagonal,
@@ -302,7 +302,24 @@ def green(
     def kernel(x):
         return _green_point(x, faces, incidence, triangles, c, diag, rel_eps, bool(exterior))
 
-    return map_points(kernel, points, batch_size=batch_size, work_per_point=4 * triangles.shape[0])
+    work = 4 * triangles.shape[0]
+    return map_points_whole_batches(kernel, points, batch_size=batch_size, work_per_point=work)
+
+
+def map_points_whole_batches(kernel, points, *, batch_size, work_per_point):
+    """`map_points` on ``points`` padded (with copies of the first point) to whole batches.
+
+    ``jax.lax.map`` evaluates a remainder that does not fill a batch with a second, separately
+    compiled copy of the kernel and concatenates the two results (a copy of the output); a
+    padded input has no remainder, so the kernel compiles once and its output is not copied.
+    """
+    n = points.shape[0]
+    size = default_batch_size(work_per_point) if batch_size is None else batch_size
+    pad = (-n) % size if size >= 1 and n > size else 0
+    if pad:
+        points = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))])
+    out = map_points(kernel, points, batch_size=batch_size, work_per_point=work_per_point)
+    return jax.tree_util.tree_map(lambda a: a[:n], out) if pad else out
 
 
 def lipman_stretch(rest: Float[Array, "c 3"], deformed: Float[Array, "c 3"], triangles) -> Float[Array, " t"]:

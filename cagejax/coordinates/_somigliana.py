@@ -24,7 +24,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._chunk import map_points
 from .._numerics import (
     bbox_diagonal,
     default_rel_eps,
@@ -43,6 +42,7 @@ from ._green import (
     face_set,
     green_face_terms,
     lipman_stretch,
+    map_points_whole_batches,
     snap_offsets,
     unit_normals,
 )
@@ -290,7 +290,8 @@ def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size, full_
     def kernel(x):
         return _sc_point(x, faces, g, incidence, diag, rel_eps, nu, full_k)
 
-    return map_points(kernel, points, batch_size=batch_size, work_per_point=8 * triangles.shape[0])
+    work = 8 * triangles.shape[0]
+    return map_points_whole_batches(kernel, points, batch_size=batch_size, work_per_point=work)
 
 
 # ---------------------------------------------------------------------------------------------
