@@ -111,11 +111,12 @@ def main() -> None:
         })  # fmt: skip
     print_table(rows)
     c, t = cage.n_vertices, cage.all_triangles.shape[0]
-    per_point = 9 * (c + t)
+    per_point = 9 * c + 3 * t
     print(
-        f"\nSomigliana blocks T (n, {c}, 3, 3) + K (n, {t}, 3, 3): {per_point} numbers per point = "
+        f"\nSomigliana binding: T (n, {c}, 3, 3) + K n (n, {t}, 3): {per_point} numbers per point = "
         f"{per_point * 8 / 1024:.1f} KiB float64, {per_point * 4 / 1024:.1f} KiB float32 "
-        f"(bind(..., dtype='float32')); 100k points: {1e5 * per_point * 8 / 2**30:.2f} GiB float64"
+        f"(bind(..., dtype='float32')); 100k points: {1e5 * per_point * 8 / 2**30:.2f} GiB float64 "
+        "(see bench_somigliana.py for pose, memory and compile time at 26k points)"
     )
     pose_table(args, cage, points[:n_sc], dtype, rng)
     print(f"peak RSS {peak_rss_mb():.0f} MB")

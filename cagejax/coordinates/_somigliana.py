@@ -258,11 +258,17 @@ def somigliana(
 
     **Arguments:**
 
-    - `points`: `(n, 3)` query points (inside the cage; the closed form is singular on the
-      lines of the cage edges, where values are finite but meaningless).
+    - `points`: `(n, 3)` query points, inside the cage or on it. Points within `eps` of a face,
+      an edge or a vertex get the limit from inside: the singular terms of the closed form take
+      their exact values there and the jump of ``T`` is restored from ``sum_i T_i = I``
+      (`_sc_point`). Outside, ``sum_i T_i = 0`` (free term 0). Within about 1e-10 diag of an
+      edge the coordinates are accurate to about ``1e-18 / distance`` (relative to the
+      diagonal): the offsets ``t - x`` round to ``eps |t - x|`` and the coordinates vary like
+      ``1 / distance`` there.
     - `cage_vertices`, `triangles`: the cage, outward-oriented.
     - `nu`: Poisson ratio in `[0, 0.5)`.
-    - `eps`: on-cage tolerance relative to the cage's bounding-box diagonal.
+    - `eps`: on-cage tolerance relative to the cage's bounding-box diagonal (default
+      `1e3 * machine epsilon`).
     - `batch_size`: points evaluated at once; memory is `O(batch_size * t)`.
 
     **Returns:** `(T, K)`: vertex blocks `(n, c, 3, 3)` and face blocks `(n, t, 3, 3)`.
