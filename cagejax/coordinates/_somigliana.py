@@ -262,7 +262,7 @@ def somigliana(
       an edge or a vertex get the limit from inside: the singular terms of the closed form take
       their exact values there and the jump of ``T`` is restored from ``sum_i T_i = I``
       (`_sc_point`). Outside, ``sum_i T_i = 0`` (free term 0). Within about 1e-10 diag of an
-      edge the coordinates are accurate to about ``1e-18 / distance`` (relative to the
+      edge the coordinates are accurate to about ``1e-16 / distance`` (relative to the
       diagonal): the offsets ``t - x`` round to ``eps |t - x|`` and the coordinates vary like
       ``1 / distance`` there.
     - `cage_vertices`, `triangles`: the cage, outward-oriented.
