@@ -7,7 +7,7 @@ triangles), cage: Spot's 120-vertex / 236-triangle cage, float64. References mea
 same run: MVC's matmul pose `weights @ C'` (the yardstick for posing), MVC bind (memory,
 compile). Pose times are best-of-5 after a compile run; memory and compile time are measured
 in a fresh subprocess per method (peak RSS of the process, and above its RSS after import;
-compile = first bind of 256 points minus the second). On a shared machine the absolute
+compile = first bind of 256 points minus the second; children run first). On a shared machine the absolute
 numbers are noisy: compare ratios within one run.
 """
 
@@ -36,11 +36,24 @@ def _model(n: int):
     return points, cage
 
 
+def _peak_mb() -> float:
+    """Peak RSS of this process (``VmHWM``: reset by exec, unlike ``ru_maxrss``, which a child
+    inherits from its parent at fork)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return peak_rss_mb()
+
+
 def child(args) -> None:
     """One method in a fresh process: compile time (256 points) and peak memory of a full bind."""
     import cagejax as cj
 
-    rss0 = peak_rss_mb()
+    rss0 = _peak_mb()
     points, cage = _model(args.points)
     # one compiled chunk shape for the small and the full bind: the second call and the full
     # bind reuse the first call's compilation
@@ -57,7 +70,7 @@ def child(args) -> None:
     b.weights.block_until_ready()
     full = time.perf_counter() - start
     stored = sum(a.size * a.dtype.itemsize for a in [b.weights, *b.extra.values()]) / 2**20
-    print(json.dumps({"compile": first - second, "bind": full, "peak": peak_rss_mb(), "import": rss0,
+    print(json.dumps({"compile": first - second, "bind": full, "peak": _peak_mb(), "import": rss0,
                       "stored": stored}))  # fmt: skip
 
 
@@ -80,6 +93,18 @@ def main() -> None:
     if args.child:
         child(args)
         return
+
+    mem = []
+    children = [("mvc", None), ("somigliana", None)] + ([] if args.smoke else [("somigliana", "float32")])
+    for method, storage in children:
+        r = _run_child(method, args.points, storage)
+        mem.append({"bind": method + (" float32 storage" if storage else ""), "points": args.points,
+                    "bind s": r["bind"], "compile s": r["compile"], "stored MB": r["stored"],
+                    "peak RSS MB": r["peak"], "above import MB": r["peak"] - r["import"]})  # fmt: skip
+    for r in mem:
+        r["compile vs mvc"] = r["compile s"] / mem[0]["compile s"]
+    print_table(mem)
+    print()
 
     import jax
     import jax.numpy as jnp
@@ -109,24 +134,13 @@ def main() -> None:
             ref.setdefault(k, per_pose)
             row[f"x{k} ms/pose"] = 1e3 * per_pose
             row[f"x{k} vs mvc"] = per_pose / ref[k]
-        row["x%d/x1 per pose" % batches[-1]] = row[f"x{batches[-1]} ms/pose"] / row["x1 ms/pose"]
+        row[f"x{batches[-1]}/x1 per pose"] = row[f"x{batches[-1]} ms/pose"] / row["x1 ms/pose"]
         rows.append(row)
     print_table(rows)
     rest = float(np.abs(np.asarray(pose(sc, jnp.asarray(v))) - points).max() / cage.diagonal())
     rest32 = float(np.abs(np.asarray(pose(sc32, jnp.asarray(v))) - points).max() / cage.diagonal())
     print(f"rest pose error / diag: float64 {rest:.1e}, float32 storage {rest32:.1e}")
 
-    print()
-    mem = []
-    children = [("mvc", None), ("somigliana", None)] + ([] if args.smoke else [("somigliana", "float32")])
-    for method, storage in children:
-        r = _run_child(method, n, storage)
-        mem.append({"bind": method + (" float32 storage" if storage else ""), "points": n,
-                    "bind s": r["bind"], "compile s": r["compile"], "stored MB": r["stored"],
-                    "peak RSS MB": r["peak"], "above import MB": r["peak"] - r["import"]})  # fmt: skip
-    for r in mem:
-        r["compile vs mvc"] = r["compile s"] / mem[0]["compile s"]
-    print_table(mem)
 
 
 def argparse_hidden():
