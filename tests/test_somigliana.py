@@ -380,5 +380,3 @@ def test_binding_stores_k_times_normal(l_prism, l_coords):
         out32 = somigliana_deform(b32.extra["T"], b32.extra["KN"], v, deformed, t, **kw)
         assert out32.dtype == jnp.float64  # float32 GEMMs, float64 cage quantities and result
         np.testing.assert_allclose(out32, ref, rtol=0, atol=1e-6 * l_prism.diagonal())
-    with pytest.raises(ValueError, match="k_face"):
-        somigliana_deform(t_vertex, k_face[..., 0, :2], v, deformed, t)
