@@ -173,7 +173,7 @@ def test_scale_invariance_and_float32(l_prism):
 def test_every_face_edge_vertex_on_and_off_the_cage(name):
     """Face centroids, edge midpoints and vertices, on the cage and 1e-10..1e-4 diag off it:
     inside (and on it) reproduction and sum phi = 1; outside 0 and 0, or x and 1 with
-    `exterior`; on the cage, the limit of the values 1e-7 diag inside."""
+    `exterior`; on the cage, the limit of the values 1e-10 diag inside."""
     from _cage_positions import cage_positions, rounding_bound
 
     cage = shapes.box(divisions=(2, 2, 2)) if name == "box" else shapes.spot()[1]
@@ -188,7 +188,7 @@ def test_every_face_edge_vertex_on_and_off_the_cage(name):
         assert np.all(np.abs(phi.sum(1) - target) <= bound)
         err = np.abs(phi @ v + psi @ n - np.where(target[:, None], x, 0.0)).max(1)
         assert np.all(err <= bound * cage.diagonal()), exterior
-    on, near = offset == 0, (offset == -1e-7) & inside
+    on, near = offset == 0, (offset == -1e-10) & inside  # converges like distance (log distance)
     assert near.sum() == on.sum() and set(kind[on]) == {"face", "edge", "vertex"}
     np.testing.assert_allclose(phi[on], phi[near], rtol=0, atol=1e-4)
     np.testing.assert_allclose(psi[on], psi[near], rtol=0, atol=1e-5)

@@ -334,7 +334,7 @@ def test_every_face_edge_vertex_on_and_off_the_cage(name):
     """Face centroids, edge midpoints and vertices, on the cage and 1e-10..1e-4 diag off it on
     either side: inside, sum T = I and the rest pose maps each point to itself (both variants);
     outside, sum T = 0 and sum T v + tau0 sum K n = 0 (Somigliana identity, free term 0); on
-    the cage, the limit of the values 1e-7 diag inside. Spot's edges used to map up to 0.15
+    the cage, the limit of the values 1e-10 diag inside. Spot's edges used to map up to 0.15
     diag away (the free term at an edge is a full matrix)."""
     cage = _position_cage(name)
     x, kind, offset, inside = cage_positions(cage, per_kind=None if name == "box" else 40)
@@ -353,8 +353,8 @@ def test_every_face_edge_vertex_on_and_off_the_cage(name):
         rest = np.asarray(somigliana_deform(t_vertex, k_face, v, v, t, nu=NU, variant=variant))
         assert np.all(np.abs(rest - x)[inside].max(1) <= bound[inside] * diag), variant
     on = offset == 0
-    near = (offset == -1e-7) & inside
-    assert near.sum() == on.sum()  # -1e-7: inward, at every position
+    near = (offset == -1e-10) & inside  # the limit converges like distance (log distance)
+    assert near.sum() == on.sum()  # -1e-10: inward, at every position
     np.testing.assert_allclose(t_vertex[on], t_vertex[near], rtol=0, atol=1e-4)
     np.testing.assert_allclose(k_face[on], k_face[near], rtol=0, atol=1e-5)
     assert set(kind[on]) == {"face", "edge", "vertex"}

@@ -314,11 +314,14 @@ def map_points_whole_batches(kernel, points, *, batch_size, work_per_point):
     padded input has no remainder, so the kernel compiles once and its output is not copied.
     """
     n = points.shape[0]
-    size = default_batch_size(work_per_point) if batch_size is None else batch_size
+    size = batch_size
+    if batch_size is None:  # a default batch that divides n needs no padding (and no copy)
+        size = default_batch_size(work_per_point)
+        size = next((b for b in range(size, size // 2, -1) if n % b == 0), size)
     pad = (-n) % size if size >= 1 and n > size else 0
     if pad:
         points = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))])
-    out = map_points(kernel, points, batch_size=batch_size, work_per_point=work_per_point)
+    out = map_points(kernel, points, batch_size=size, work_per_point=work_per_point)
     return jax.tree_util.tree_map(lambda a: a[:n], out) if pad else out
 
 
