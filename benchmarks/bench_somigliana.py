@@ -95,7 +95,8 @@ def main() -> None:
         return
 
     mem = []
-    children = [("mvc", None), ("somigliana", None)] + ([] if args.smoke else [("somigliana", "float32")])
+    # --smoke: one (cheap) child, to check the machinery; Somigliana compiles once, below
+    children = [("mvc", None)] + ([] if args.smoke else [("somigliana", None), ("somigliana", "float32")])
     for method, storage in children:
         r = _run_child(method, args.points, storage)
         mem.append({"bind": method + (" float32 storage" if storage else ""), "points": args.points,
