@@ -11,7 +11,9 @@ directly vs jitted vs `bind`, MVC bind peak memory, and PMVC's direction count v
    warm-up bind that compiles), with the size of the weights and of one chunk for comparison;
    `tracemalloc` gives the host (NumPy) part.
 4. PMVC for 384, 1536 and 3456 directions: bind time as a multiple of MVC's, reproduction
-   error `max |W C - x| / diag`, the smallest weight, and the largest difference to MVC.
+   error `max |W C - x| / diag`, the smallest weight, the discretization error (largest
+   difference to PMVC with 4x the largest count) and the largest difference to MVC (where MVC
+   is negative PMVC differs by design).
 Timings on a shared machine are noisy; only the ratios measured in one run mean much.
 """
 
@@ -29,7 +31,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's cagejax first
 from _timing import best_time, parser, print_table, setup  # noqa: E402
 
-_CAGEMODELER = Path(__file__).resolve().parents[2] / "shared" / "data" / "cagemodeler"
+_ROOT = Path(__file__).resolve().parents[1]
+# the shared reference data next to the checkout (../shared), or above a worktree folder
+_CAGEMODELER = next(
+    (p / "shared" / "data" / "cagemodeler" for p in (_ROOT, _ROOT.parent, _ROOT.parent.parent)
+     if (p / "shared" / "data" / "cagemodeler").is_dir()),
+    _ROOT / "shared" / "data" / "cagemodeler",
+)  # fmt: skip
 
 
 def _inside_points(cj, cage, n, rng):
@@ -134,6 +142,8 @@ def pmvc_directions(cj, points, cage, repeat, counts):
     v = np.asarray(cage.vertices, dtype=np.float64)
     t_mvc = best_time(lambda: cj.bind(points, cage, method="mvc").weights, repeat=repeat)
     ref = np.asarray(cj.bind(points, cage, method="mvc").weights, dtype=np.float64)
+    fine = 4 * max(counts)  # the discretization error is measured against 4x the directions
+    finest = np.asarray(cj.bind(points, cage, method="pmvc", n_directions=fine).weights, dtype=np.float64)
     rows = []
     for n_dir in counts:
         seconds = best_time(lambda n=n_dir: cj.bind(points, cage, method="pmvc", n_directions=n).weights,
@@ -141,7 +151,8 @@ def pmvc_directions(cj, points, cage, repeat, counts):
         w = np.asarray(cj.bind(points, cage, method="pmvc", n_directions=n_dir).weights, dtype=np.float64)
         rows.append({"n_directions": n_dir, "points": len(points), "bind_s": seconds, "x_mvc": seconds / t_mvc,
                      "repro/diag": float(np.abs(w @ v - points).max() / cage.diagonal()),
-                     "min_w": float(w.min()), "max|w-mvc|": float(np.abs(w - ref).max())})  # fmt: skip
+                     "min_w": float(w.min()), f"max|w-w({fine})|": float(np.abs(w - finest).max()),
+                     "max|w-mvc|": float(np.abs(w - ref).max())})  # fmt: skip
     return rows
 
 

@@ -283,8 +283,6 @@ def test_far_points_keep_relative_accuracy(distance, spot):
 def test_small_angle_form_matches_mean_vector_form():
     """Where both apply (angles below the switch), the small-angle form equals the mean-vector
     form; continuity across the switch."""
-    from cagejax.coordinates._mvc import SMALL_ANGLE, _mvc_point
-
     v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
     t = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     for dist in (8.0, 12.0, 30.0):  # the largest triangle subtends ~SMALL_ANGLE near 12
@@ -292,7 +290,6 @@ def test_small_angle_form_matches_mean_vector_form():
         w = np.asarray(mvc(x, v, t))[0]
         ref = _integral_mvc(x[0], v, t, n=24)
         np.testing.assert_allclose(w, ref, rtol=1e-11, atol=1e-11 * np.abs(ref).max())
-    assert SMALL_ANGLE <= 0.1 and callable(_mvc_point)
 
 
 def test_far_points_float32_and_gradients(spot):
@@ -305,3 +302,22 @@ def test_far_points_float32_and_gradients(spot):
     assert np.abs(w32 @ v - x).max() / (1e3 * diag) < 1e-4
     g = jax.grad(lambda p: jnp.sum(mvc(p, v, t) @ v[:, 0] ** 2))(x)
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_float32_near_the_cage(spot):
+    """float32 against float64 at 0.023 diagonals inside the Spot cage (issue: weight errors up
+    to 0.032, 3.2e-3 diagonals after moving one cage vertex by 0.1 diagonals). Moving any one
+    vertex by 0.1 diagonals now moves every point within 1e-4 diagonals of its float64 image
+    (measured 5.9e-5)."""
+    cage = spot[1]
+    v, t = np.asarray(cage.vertices), np.asarray(cage.triangles)
+    diag = np.linalg.norm(v.max(0) - v.min(0))
+    rng = np.random.default_rng(0)
+    normal = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    f = rng.integers(0, len(t), 120)
+    x = np.einsum("nk,nkd->nd", rng.dirichlet(np.ones(3), len(f)), v[t[f]]) - 0.023 * diag * normal[f]
+    w64 = np.asarray(mvc(x, v, t))
+    w32 = np.asarray(mvc(jnp.asarray(x, jnp.float32), jnp.asarray(v, jnp.float32), t), np.float64)
+    assert 0.1 * np.abs(w32 - w64).max() < 1e-4
+    assert np.abs(w32 @ v - x).max() / diag < 1e-5
