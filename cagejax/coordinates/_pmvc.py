@@ -34,7 +34,10 @@ from .._numerics import (
 from .._registry import Method, MethodProperties, register
 from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame
 
-DEFAULT_DIRECTIONS = 6 * 24 * 24
+# 6 * 16^2: in bench_reference_ratios its largest discretization error on Spot (against 4x the
+# directions) equals that of 6 * 24^2 = 3456 (3.3e-3, set by visibility events) at 2.25x less work;
+# 384 directions doubled it (7.3e-3). Reproduction and positivity are exact at every count.
+DEFAULT_DIRECTIONS = 6 * 16 * 16
 
 
 class PointsOutsideCageError(CagejaxError):
