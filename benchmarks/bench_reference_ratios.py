@@ -53,17 +53,17 @@ def _inside_points(cj, cage, n, rng):
     return np.concatenate(out)[:n]
 
 
-def _quad_cage(cj):
+def _quad_cage(cj, smoke=False):
     path = _CAGEMODELER / "spot_quad_cage.obj"
-    if path.exists():
+    if path.exists() and not smoke:
         return "spot quad cage", cj.load_cage(path)
     from cagejax import shapes
 
-    return "box quad cage", shapes.box(divisions=(3, 3, 3), quads=True)
+    return "box quad cage", shapes.box(divisions=(2, 2, 2) if smoke else (3, 3, 3), quads=True)
 
 
-def qgc_vs_qmvc(cj, points, repeat):
-    name, cage = _quad_cage(cj)
+def qgc_vs_qmvc(cj, points, repeat, smoke=False):
+    name, cage = _quad_cage(cj, smoke)
     rows = []
     times = {}
     for method in ("qmvc", "qgc"):
@@ -169,11 +169,14 @@ def main(argv=None):
     model = np.asarray(mesh.vertices, dtype=np.float64)
 
     print("QGC vs QMVC bind on a quad cage (same points, same run)")
-    n_quad = 200 if args.smoke else len(model)
-    print_table(qgc_vs_qmvc(cj, model[:n_quad].astype(dtype), repeat))
+    if args.smoke:
+        quad_points = np.random.default_rng(1).uniform(-0.8, 0.8, (64, 3))
+    else:
+        quad_points = model
+    print_table(qgc_vs_qmvc(cj, quad_points.astype(dtype), repeat, args.smoke))
 
     print("\nMVC: direct call (self-compiling) vs jax.jit vs bind")
-    n_big = 2048 if args.smoke else 26000
+    n_big = 1024 if args.smoke else 26000
     big = _inside_points(cj, spot_cage, n_big, rng).astype(dtype)
     print_table(mvc_call_modes(cj, big, spot_cage, repeat))
 
@@ -181,9 +184,9 @@ def main(argv=None):
     print_table(mvc_bind_memory(big, spot_cage, np.dtype(dtype).name))
 
     print("\nPMVC directions vs MVC (points of the Spot model, inside its cage)")
-    n_pmvc = 64 if args.smoke else 512
+    n_pmvc = 32 if args.smoke else 512
     pts = model[rng.choice(len(model), n_pmvc, replace=False)].astype(dtype)
-    counts = (384, 1536) if args.smoke else (384, 1536, 3456)
+    counts = (96, 384) if args.smoke else (384, 1536, 3456)
     print_table(pmvc_directions(cj, pts, spot_cage, repeat, counts))
     print(f"\ndtype {np.dtype(dtype).name}; timings are noisy (shared machine), ratios are same-run")
 
