@@ -7,9 +7,10 @@ directly vs jitted vs `bind`, MVC bind peak memory, and PMVC's direction count v
    to QMVC bind on the same cage and points (CageModeler's ratio on a 34-quad cage: 2.8x).
 2. `cagejax.coordinates.mvc(points, V, T)` called directly (it compiles itself), under an
    outer `jax.jit`, and through `bind`, on points inside the Spot cage (26k points; --smoke 2k).
-3. MVC bind peak memory in a fresh subprocess: peak RSS above the RSS after import (and a
-   warm-up bind that compiles), with the size of the weights and of one chunk for comparison;
-   `tracemalloc` gives the host (NumPy) part.
+3. MVC bind peak memory in a fresh subprocess: peak resident memory during the bind (sampled
+   every 2 ms) above the resident memory after import, and above that after a warm-up bind that
+   compiles, with the size of the weights and of one chunk of output for comparison;
+   `tracemalloc` gives the host (NumPy) part. Linux only (`/proc/self/statm`).
 4. PMVC for 384, 1536 and 3456 directions: bind time as a multiple of MVC's, reproduction
    error `max |W C - x| / diag`, the smallest weight, the discretization error (largest
    difference to PMVC with 4x the largest count) and the largest difference to MVC (where MVC
@@ -96,25 +97,39 @@ def mvc_call_modes(cj, points, cage, repeat):
 
 
 _MEMORY_CHILD = r"""
-import json, resource, sys, tracemalloc
+import json, sys, threading, time, tracemalloc
 import numpy as np
 import jax
 jax.config.update("jax_enable_x64", sys.argv[2] == "float64")
 sys.path.insert(0, sys.argv[3])
 import cagejax as cj
-from cagejax import shapes
 data = np.load(sys.argv[1])
 points, cage = data["points"], cj.Cage(data["vertices"], data["triangles"])
-rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+def rss():  # current resident memory (MB), not the process's all-time peak
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 2**20
+
+peak = [0.0]
+def sample(stop):
+    while not stop.is_set():
+        peak[0] = max(peak[0], rss())
+        time.sleep(0.002)
+
 after_import = rss()
 cj.bind(points[:8192], cage, method="mvc")  # compile the chunk once
 warm = rss()
+stop = threading.Event()
+thread = threading.Thread(target=sample, args=(stop,), daemon=True)
+thread.start()
 tracemalloc.start()
 w = cj.bind(points, cage, method="mvc").weights
 jax.block_until_ready(w)
 host_peak = tracemalloc.get_traced_memory()[1] / 2**20
-print(json.dumps({"after_import": after_import, "warm": warm, "peak": rss(), "host_peak": host_peak,
-                  "weights": w.nbytes / 2**20}))
+stop.set()
+thread.join()
+print(json.dumps({"after_import": after_import, "warm": warm, "peak": max(peak[0], rss()),
+                  "host_peak": host_peak, "weights": w.nbytes / 2**20}))
 """
 
 
