@@ -138,7 +138,8 @@ def mvc_bind_memory(points, cage, dtype_name):
 
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "input.npz")
-        np.savez(path, points=points, vertices=np.asarray(cage.vertices), triangles=np.asarray(cage.triangles))
+        np.savez(path, points=points, vertices=np.asarray(cage.vertices),
+                 triangles=np.asarray(cage.triangles))  # fmt: skip
         root = str(Path(__file__).resolve().parents[1])
         out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, path, dtype_name, root],
                              capture_output=True, text=True, check=True)  # fmt: skip
@@ -164,7 +165,8 @@ def pmvc_directions(cj, points, cage, repeat, counts):
         seconds = best_time(lambda n=n_dir: cj.bind(points, cage, method="pmvc", n_directions=n).weights,
                             repeat=repeat)  # fmt: skip
         w = np.asarray(cj.bind(points, cage, method="pmvc", n_directions=n_dir).weights, dtype=np.float64)
-        rows.append({"n_directions": n_dir, "points": len(points), "bind_s": seconds, "x_mvc": seconds / t_mvc,
+        rows.append({"n_directions": n_dir, "points": len(points), "bind_s": seconds,
+                     "x_mvc": seconds / t_mvc,
                      "repro/diag": float(np.abs(w @ v - points).max() / cage.diagonal()),
                      "min_w": float(w.min()), f"max|w-w({fine})|": float(np.abs(w - finest).max()),
                      "max|w-mvc|": float(np.abs(w - ref).max())})  # fmt: skip

@@ -13,6 +13,7 @@ points keep full relative accuracy.
 from __future__ import annotations
 
 import functools
+import math
 from fractions import Fraction
 
 import jax
@@ -118,7 +119,7 @@ def snap_to_cage(x, weights, on_face, bary, tris: TriangleSet, rel_eps: float):
 _BERNOULLI = [Fraction(1, 6), Fraction(-1, 30), Fraction(1, 42), Fraction(-1, 30), Fraction(5, 66),
               Fraction(-691, 2730), Fraction(7, 6)]  # fmt: skip
 _THETA_OVER_SIN = [
-    float((-1) ** (j + 1) * (2 ** (2 * j) - 2) * b / Fraction(np.prod(np.arange(1, 2 * j + 1, dtype=np.float64))))
+    float((-1) ** (j + 1) * (2 ** (2 * j) - 2) * b / Fraction(math.factorial(2 * j)))
     for j, b in enumerate(_BERNOULLI, start=1)
 ]
 SMALL_ANGLE = 0.1  # below this (radians) for all three edges: `small_angle_weights`

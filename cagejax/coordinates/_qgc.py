@@ -244,7 +244,8 @@ def qgc(
     **Returns:** `(phi (n, c), psi (n, t), psi_quad (n, q, 4))`. Compiled on first call (jitted,
     options static).
     """
-    return _qgc(points, cage_vertices, triangles, quads, eps=static_float(eps), batch_size=static_int(batch_size))
+    return _qgc(points, cage_vertices, triangles, quads, eps=static_float(eps),
+                batch_size=static_int(batch_size))  # fmt: skip
 
 
 @functools.partial(jax.jit, static_argnames=("eps", "batch_size"))

@@ -313,7 +313,8 @@ def qmvc(
 
 
 @functools.partial(jax.jit, static_argnames=("n_samples", "eps", "batch_size"))
-def _qmvc(points, cage_vertices, triangles, quads, *, n_samples: int, eps: float | None, batch_size: int | None):
+def _qmvc(points, cage_vertices, triangles, quads, *, n_samples: int, eps: float | None,
+          batch_size: int | None):  # fmt: skip
     points = jnp.asarray(points)
     cage_vertices = jnp.asarray(cage_vertices)
     dtype = floating_dtype(points, cage_vertices)
