@@ -165,7 +165,7 @@ def corner_normals(vertices: Float[Array, "c 3"], quads: Int[Array, "q 4"]) -> F
 
 
 def _qgc_point(x, tri_faces, tri_incidence, qc, quad_incidence, constraint, scales, c, diag, rel_eps, dtype):
-    parts_sigma, parts_on, parts = [], [], []
+    parts_sigma, parts_on = [], []
     if tri_faces is not None:
         et = tuple(vsub(p, x) for p in tri_faces.corners)
         d = [safe_sqrt(vdot(ev, ev)) for ev in et]
