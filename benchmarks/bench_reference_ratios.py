@@ -7,11 +7,14 @@ directly vs jitted vs `bind`, MVC bind peak memory, and PMVC's direction count v
    to QMVC bind on the same cage and points (CageModeler's ratio on a 34-quad cage: 2.8x).
 2. `cagejax.coordinates.mvc(points, V, T)` called directly (it compiles itself), under an
    outer `jax.jit`, and through `bind`, on points inside the Spot cage (26k points; --smoke 2k).
-3. MVC bind peak memory in a fresh subprocess: peak RSS above the RSS after import (and a
-   warm-up bind that compiles), with the size of the weights and of one chunk for comparison;
-   `tracemalloc` gives the host (NumPy) part.
+3. MVC bind peak memory in a fresh subprocess: peak resident memory during the bind (sampled
+   every 2 ms) above the resident memory after import, and above that after a warm-up bind that
+   compiles, with the size of the weights and of one chunk of output for comparison;
+   `tracemalloc` gives the host (NumPy) part. Linux only (`/proc/self/statm`).
 4. PMVC for 384, 1536 and 3456 directions: bind time as a multiple of MVC's, reproduction
-   error `max |W C - x| / diag`, the smallest weight, and the largest difference to MVC.
+   error `max |W C - x| / diag`, the smallest weight, the discretization error (largest
+   difference to PMVC with 4x the largest count) and the largest difference to MVC (where MVC
+   is negative PMVC differs by design).
 Timings on a shared machine are noisy; only the ratios measured in one run mean much.
 """
 
@@ -29,7 +32,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's cagejax first
 from _timing import best_time, parser, print_table, setup  # noqa: E402
 
-_CAGEMODELER = Path(__file__).resolve().parents[2] / "shared" / "data" / "cagemodeler"
+_ROOT = Path(__file__).resolve().parents[1]
+# the shared reference data next to the checkout (../shared), or above a worktree folder
+_CAGEMODELER = next(
+    (p / "shared" / "data" / "cagemodeler" for p in (_ROOT, _ROOT.parent, _ROOT.parent.parent)
+     if (p / "shared" / "data" / "cagemodeler").is_dir()),
+    _ROOT / "shared" / "data" / "cagemodeler",
+)  # fmt: skip
 
 
 def _inside_points(cj, cage, n, rng):
@@ -45,17 +54,17 @@ def _inside_points(cj, cage, n, rng):
     return np.concatenate(out)[:n]
 
 
-def _quad_cage(cj):
+def _quad_cage(cj, smoke=False):
     path = _CAGEMODELER / "spot_quad_cage.obj"
-    if path.exists():
+    if path.exists() and not smoke:
         return "spot quad cage", cj.load_cage(path)
     from cagejax import shapes
 
-    return "box quad cage", shapes.box(divisions=(3, 3, 3), quads=True)
+    return "box quad cage", shapes.box(divisions=(2, 2, 2) if smoke else (3, 3, 3), quads=True)
 
 
-def qgc_vs_qmvc(cj, points, repeat):
-    name, cage = _quad_cage(cj)
+def qgc_vs_qmvc(cj, points, repeat, smoke=False):
+    name, cage = _quad_cage(cj, smoke)
     rows = []
     times = {}
     for method in ("qmvc", "qgc"):
@@ -88,25 +97,39 @@ def mvc_call_modes(cj, points, cage, repeat):
 
 
 _MEMORY_CHILD = r"""
-import json, resource, sys, tracemalloc
+import json, sys, threading, time, tracemalloc
 import numpy as np
 import jax
 jax.config.update("jax_enable_x64", sys.argv[2] == "float64")
 sys.path.insert(0, sys.argv[3])
 import cagejax as cj
-from cagejax import shapes
 data = np.load(sys.argv[1])
 points, cage = data["points"], cj.Cage(data["vertices"], data["triangles"])
-rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+def rss():  # current resident memory (MB), not the process's all-time peak
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 2**20
+
+peak = [0.0]
+def sample(stop):
+    while not stop.is_set():
+        peak[0] = max(peak[0], rss())
+        time.sleep(0.002)
+
 after_import = rss()
 cj.bind(points[:8192], cage, method="mvc")  # compile the chunk once
 warm = rss()
+stop = threading.Event()
+thread = threading.Thread(target=sample, args=(stop,), daemon=True)
+thread.start()
 tracemalloc.start()
 w = cj.bind(points, cage, method="mvc").weights
 jax.block_until_ready(w)
 host_peak = tracemalloc.get_traced_memory()[1] / 2**20
-print(json.dumps({"after_import": after_import, "warm": warm, "peak": rss(), "host_peak": host_peak,
-                  "weights": w.nbytes / 2**20}))
+stop.set()
+thread.join()
+print(json.dumps({"after_import": after_import, "warm": warm, "peak": max(peak[0], rss()),
+                  "host_peak": host_peak, "weights": w.nbytes / 2**20}))
 """
 
 
@@ -115,7 +138,8 @@ def mvc_bind_memory(points, cage, dtype_name):
 
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "input.npz")
-        np.savez(path, points=points, vertices=np.asarray(cage.vertices), triangles=np.asarray(cage.triangles))
+        np.savez(path, points=points, vertices=np.asarray(cage.vertices),
+                 triangles=np.asarray(cage.triangles))  # fmt: skip
         root = str(Path(__file__).resolve().parents[1])
         out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, path, dtype_name, root],
                              capture_output=True, text=True, check=True)  # fmt: skip
@@ -134,14 +158,18 @@ def pmvc_directions(cj, points, cage, repeat, counts):
     v = np.asarray(cage.vertices, dtype=np.float64)
     t_mvc = best_time(lambda: cj.bind(points, cage, method="mvc").weights, repeat=repeat)
     ref = np.asarray(cj.bind(points, cage, method="mvc").weights, dtype=np.float64)
+    fine = 4 * max(counts)  # the discretization error is measured against 4x the directions
+    finest = np.asarray(cj.bind(points, cage, method="pmvc", n_directions=fine).weights, dtype=np.float64)
     rows = []
     for n_dir in counts:
         seconds = best_time(lambda n=n_dir: cj.bind(points, cage, method="pmvc", n_directions=n).weights,
                             repeat=repeat)  # fmt: skip
         w = np.asarray(cj.bind(points, cage, method="pmvc", n_directions=n_dir).weights, dtype=np.float64)
-        rows.append({"n_directions": n_dir, "points": len(points), "bind_s": seconds, "x_mvc": seconds / t_mvc,
+        rows.append({"n_directions": n_dir, "points": len(points), "bind_s": seconds,
+                     "x_mvc": seconds / t_mvc,
                      "repro/diag": float(np.abs(w @ v - points).max() / cage.diagonal()),
-                     "min_w": float(w.min()), "max|w-mvc|": float(np.abs(w - ref).max())})  # fmt: skip
+                     "min_w": float(w.min()), f"max|w-w({fine})|": float(np.abs(w - finest).max()),
+                     "max|w-mvc|": float(np.abs(w - ref).max())})  # fmt: skip
     return rows
 
 
@@ -158,11 +186,14 @@ def main(argv=None):
     model = np.asarray(mesh.vertices, dtype=np.float64)
 
     print("QGC vs QMVC bind on a quad cage (same points, same run)")
-    n_quad = 200 if args.smoke else len(model)
-    print_table(qgc_vs_qmvc(cj, model[:n_quad].astype(dtype), repeat))
+    if args.smoke:
+        quad_points = np.random.default_rng(1).uniform(-0.8, 0.8, (64, 3))
+    else:
+        quad_points = model
+    print_table(qgc_vs_qmvc(cj, quad_points.astype(dtype), repeat, args.smoke))
 
     print("\nMVC: direct call (self-compiling) vs jax.jit vs bind")
-    n_big = 2048 if args.smoke else 26000
+    n_big = 1024 if args.smoke else 26000
     big = _inside_points(cj, spot_cage, n_big, rng).astype(dtype)
     print_table(mvc_call_modes(cj, big, spot_cage, repeat))
 
@@ -170,9 +201,9 @@ def main(argv=None):
     print_table(mvc_bind_memory(big, spot_cage, np.dtype(dtype).name))
 
     print("\nPMVC directions vs MVC (points of the Spot model, inside its cage)")
-    n_pmvc = 64 if args.smoke else 512
+    n_pmvc = 32 if args.smoke else 512
     pts = model[rng.choice(len(model), n_pmvc, replace=False)].astype(dtype)
-    counts = (384, 1536) if args.smoke else (384, 1536, 3456)
+    counts = (96, 384) if args.smoke else (384, 1536, 3456)
     print_table(pmvc_directions(cj, pts, spot_cage, repeat, counts))
     print(f"\ndtype {np.dtype(dtype).name}; timings are noisy (shared machine), ratios are same-run")
 
