@@ -16,6 +16,7 @@ from ._mec import mec as mec
 from ._mlc import mlc as mlc
 from ._mvc import mvc as mvc
 from ._newton import NewtonConfig as NewtonConfig
+from ._pmvc import PointsOutsideCageError as PointsOutsideCageError
 from ._pmvc import pmvc as pmvc
 from ._qgc import qgc as qgc
 from ._qgc import qgc_deform as qgc_deform
