@@ -25,6 +25,7 @@ from ._cage import orient_faces as orient_faces
 from ._cage import validate_cage as validate_cage
 from ._errors import CagejaxError as CagejaxError
 from ._errors import OptionError as OptionError
+from ._errors import OutsideCageError as OutsideCageError
 from ._errors import SolverError as SolverError
 from ._io import Mesh as Mesh
 from ._io import MeshFormatError as MeshFormatError
@@ -45,6 +46,14 @@ from ._registry import get_method as get_method
 from ._registry import methods as methods
 from ._registry import register as register
 from ._view import view as view
+
+from ._animate import AnimationError as AnimationError  # isort: skip
+from .coordinates import LBCError as LBCError  # isort: skip
+from .coordinates._sbc import NonPlanarFaceError as NonPlanarFaceError  # isort: skip
+from .embedding import EmbeddingError as EmbeddingError  # isort: skip
+from .embedding import TetMeshFormatError as TetMeshFormatError  # isort: skip
+from .multicage import MultiCageError as MultiCageError  # isort: skip
+from .skeleton import SkeletonError as SkeletonError  # isort: skip
 
 try:
     __version__ = version("cagejax")

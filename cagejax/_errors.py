@@ -19,3 +19,8 @@ class OptionError(CagejaxError):
 
 class SolverError(CagejaxError):
     """A solver that did not reach its tolerance, raised only where the caller asked for it."""
+
+
+class OutsideCageError(CagejaxError):
+    """Points given to a coordinate type that is defined only inside the cage (or its convex hull)
+    lie outside it; the message names how many and which."""

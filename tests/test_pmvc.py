@@ -85,7 +85,7 @@ def test_errors(cube):
 
 
 def test_refuses_points_outside_the_cage(cube, l_prism):
-    from cagejax.coordinates._pmvc import PointsOutsideCageError
+    from cagejax import OutsideCageError as PointsOutsideCageError
 
     v, t = np.asarray(cube.vertices), np.asarray(cube.triangles)
     inside = np.array([[0.1, 0.2, -0.3], [1.0, 0.0, 0.0], [1.0, 1.0, 1.0]])  # inside, on a face, at a vertex

@@ -12,12 +12,11 @@ from ._lbc import LBCError as LBCError
 from ._lbc import lbc as lbc
 from ._lbc import prepare_lbc as prepare_lbc
 from ._lbc import solve_lbc as solve_lbc
-from ._mec import OutsideCageError as OutsideCageError
+from .._errors import OutsideCageError as OutsideCageError
 from ._mec import mec as mec
 from ._mlc import mlc as mlc
 from ._mvc import mvc as mvc
 from ._newton import NewtonConfig as NewtonConfig
-from ._pmvc import PointsOutsideCageError as PointsOutsideCageError
 from ._pmvc import pmvc as pmvc
 from ._qgc import qgc as qgc
 from ._qgc import qgc_deform as qgc_deform

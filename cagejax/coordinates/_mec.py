@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._errors import CagejaxError, OptionError
+from .._errors import CagejaxError, OptionError, OutsideCageError
 from .._numerics import (
     bbox_diagonal,
     default_rel_eps,
@@ -344,10 +344,6 @@ def mec(
 
 
 # ---- host-side checks: which points lie outside the cage (or its convex hull) --------------
-
-
-class OutsideCageError(CagejaxError):
-    """Points where the requested coordinates are not defined (outside the cage or its hull)."""
 
 
 def default_outside_tol(dtype) -> float:

@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._chunk import map_points
-from .._errors import CagejaxError
+from .._errors import OutsideCageError
 from .._numerics import (
     default_rel_eps,
     floating_dtype,
@@ -38,10 +38,6 @@ from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame
 # directions) equals that of 6 * 24^2 = 3456 (3.3e-3, set by visibility events) at 2.25x less work;
 # 384 directions doubled it (7.3e-3). Reproduction and positivity are exact at every count.
 DEFAULT_DIRECTIONS = 6 * 16 * 16
-
-
-class PointsOutsideCageError(CagejaxError):
-    """Query points outside the cage, given to a method defined only inside it (PMVC)."""
 
 
 def points_outside(points, vertices, triangles, rel_eps: float) -> np.ndarray:
@@ -64,14 +60,14 @@ def points_outside(points, vertices, triangles, rel_eps: float) -> np.ndarray:
 
 
 def check_inside(points, vertices, triangles, eps: float | None, method: str = "pmvc") -> None:
-    """Raise `PointsOutsideCageError` naming the points outside the cage (see `points_outside`)."""
+    """Raise `OutsideCageError` naming the points outside the cage (see `points_outside`)."""
     p = np.asarray(points)
     dtype = floating_dtype(p, np.asarray(vertices))
     rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
     bad = points_outside(p, vertices, triangles, rel_eps)
     if len(bad):
         shown = ", ".join(str(int(i)) for i in bad[:10]) + (", ..." if len(bad) > 10 else "")
-        raise PointsOutsideCageError(
+        raise OutsideCageError(
             f"{len(bad)} of {len(p)} points are outside the cage (points {shown}; first at "
             f"{np.asarray(p[bad[0]], dtype=np.float64).tolist()}); {method} is defined only inside "
             "it (rays from outside miss the cage): use mvc, sbc or qmvc for exterior points"
@@ -170,7 +166,7 @@ def pmvc(
     **Arguments:**
 
     - `points`: `(n, 3)` query points inside the cage or on it. Points outside raise
-      `PointsOutsideCageError` naming them (checked on the host when the inputs are concrete;
+      `OutsideCageError` naming them (checked on the host when the inputs are concrete;
       under an outer `jax.jit` the check cannot run and exterior points get all-zero weights).
     - `cage_vertices`: `(c, 3)` cage vertex positions.
     - `triangles`: `(t, 3)` outward triangles.
