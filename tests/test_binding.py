@@ -128,6 +128,7 @@ def test_deform_gradient_wrt_deformed_cage(cube_binding):
     np.testing.assert_allclose(b.deform(batch[None])[0, 1], b.deform(batch[1]), atol=1e-13)
 
 
+@pytest.mark.slow
 def test_bind_differentiable_wrt_rest_cage_and_points():
     cube = shapes.cube()
     x = np.array([[0.2, -0.1, 0.4], [0.5, 0.5, -0.3]])

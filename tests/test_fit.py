@@ -99,6 +99,7 @@ def test_regularizers_vanish_at_rest_and_rigid_motions(setup):
     assert float(fit.rigidity_energy(topo, v, stretched)) > 1e-3
 
 
+@pytest.mark.slow
 def test_distances_against_libigl():
     import igl
 
@@ -115,6 +116,7 @@ def test_distances_against_libigl():
     assert np.all(sd[inside] > 0) and np.all(sd[np.linalg.norm(q[:40], axis=1) > 1.01] < 0)
 
 
+@pytest.mark.slow
 def test_fit_rest_cage_tightens_and_keeps_enclosing():
     cage = shapes.box(divisions=(2, 2, 2))
     model = shapes.icosphere(1, radius=0.6)
@@ -127,6 +129,7 @@ def test_fit_rest_cage_tightens_and_keeps_enclosing():
     cj.validate_cage(res.cage_vertices, np.asarray(cage.triangles), np.asarray(cage.quads))
 
 
+@pytest.mark.slow
 def test_rest_cage_loss_gradient_through_binding():
     cage = shapes.box(divisions=(2, 2, 2))
     points = np.random.default_rng(3).uniform(-0.5, 0.5, (30, 3))
@@ -212,6 +215,7 @@ def test_scan_recovers_known_cage_from_shuffled_cloud(scan_case, noise):
     assert np.all(np.isfinite(res.loss_history)) and res.loss < 0.05 * res.loss_history[0]
 
 
+@pytest.mark.slow
 def test_scan_outliers_need_robust(scan_case):
     cage, binding, truth, posed, cloud, rng = scan_case
     target = cloud.copy()
@@ -224,6 +228,7 @@ def test_scan_outliers_need_robust(scan_case):
     assert plain[1] > 2 * model_err  # without a robust penalty the outliers pull the model
 
 
+@pytest.mark.slow
 def test_scan_partial_one_sided(scan_case):
     cage, binding, truth, posed, cloud, _ = scan_case
     seen = cloud[cloud[:, 0] > -0.2]  # the scanner sees a bit more than half

@@ -113,6 +113,7 @@ def test_similarity_exact_and_affine_not(l_prism):
     assert err > 1e-2  # general affine maps are not reproduced (FORMULAS.md §5.5)
 
 
+@pytest.mark.slow
 def test_bind_and_deform_batched(spot):
     mesh, cage = spot
     p = mesh.vertices[::10]
@@ -138,6 +139,7 @@ def test_pose_gradients(l_prism):
     check_grads(b.deform, (v,), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_bind_gradients_and_finite_at_degenerate(cube):
     rng = np.random.default_rng(5)
     v, t = np.asarray(cube.vertices), cube.triangles
@@ -154,6 +156,7 @@ def test_bind_gradients_and_finite_at_degenerate(cube):
         assert all(np.all(np.isfinite(j)) for j in jax.tree_util.tree_leaves((jx, jv)))
 
 
+@pytest.mark.slow
 def test_scale_invariance_and_float32(l_prism):
     rng = np.random.default_rng(6)
     x = np.concatenate([random_inside_l(rng, 10), [[1.0, 0.5, 0.5], [3.0, 0.2, 0.1]]])
@@ -194,6 +197,7 @@ def test_every_face_edge_vertex_on_and_off_the_cage(name):
     np.testing.assert_allclose(psi[on], psi[near], rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_bind_gradients_on_edges_and_vertices():
     """Gradients in the points and the rest cage at an edge midpoint and a vertex of a
     subdivided box (finite), and 1e-4 diag inside them (equal to central differences)."""

@@ -144,6 +144,7 @@ def test_rigid_and_affine_invariance(l_prism):
     assert np.abs(w3 - w).max() > 1e-3
 
 
+@pytest.mark.slow
 def test_batch_size_and_jit_vmap(spot):
     mesh, cage = spot
     p = mesh.vertices[:500]
@@ -156,6 +157,7 @@ def test_batch_size_and_jit_vmap(spot):
     np.testing.assert_allclose(per_point, full[:50], atol=1e-10)
 
 
+@pytest.mark.slow
 def test_float32(spot):
     mesh, cage = spot
     p = jnp.asarray(mesh.vertices[:300], dtype=jnp.float32)
@@ -169,6 +171,7 @@ def test_float32(spot):
     np.testing.assert_allclose(mvc(v32, v32, cage.triangles), np.eye(cage.n_vertices), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences(l_prism):
     rng = np.random.default_rng(6)
     x = random_inside_l(rng, 4)
@@ -177,6 +180,7 @@ def test_gradients_match_finite_differences(l_prism):
     check_grads(lambda c: mvc(x, c, t), (v,), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_gradients_finite_at_degenerate_points(cube):
     v, t = np.asarray(cube.vertices), cube.triangles
     x = np.array([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0], [0.3, 0.2, 1.0], [1.0, 1.0 + 1e-14, 0.5],

@@ -25,7 +25,13 @@ def _run(path: Path, monkeypatch, small: bool, timeout: int):
     return nb
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+# the heavier notebooks run small in the slow set only (and full size there too), keeping the
+# default suite short
+_HEAVY = {"02_compare_coordinates", "03_cage_fitting", "05_systems"}
+_SMALL = [pytest.param(p, marks=pytest.mark.slow) if p.stem in _HEAVY else p for p in NOTEBOOKS]
+
+
+@pytest.mark.parametrize("path", _SMALL, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_small(path, monkeypatch):
     _run(path, monkeypatch, small=True, timeout=300)
     assert list((path.parent / "figures").glob(f"{path.stem[:2]}_*.png"))

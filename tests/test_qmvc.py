@@ -139,6 +139,7 @@ def test_mixed_tri_quad_bind():
     assert props.faces == "tri-quad" and props.lagrange and props.linear_precision
 
 
+@pytest.mark.slow
 def test_float32_and_batching():
     v, q = _bent_box()
     x = np.random.default_rng(5).uniform(-0.6, 0.6, (40, 3))
@@ -152,6 +153,7 @@ def test_float32_and_batching():
     np.testing.assert_allclose(_qmvc(x, v, None, q, batch_size=7), w64, atol=1e-13)
 
 
+@pytest.mark.slow
 def test_gradients():
     v, q = _bent_box()
     x = np.random.default_rng(6).uniform(-0.5, 0.5, (2, 3))

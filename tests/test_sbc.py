@@ -145,6 +145,7 @@ def test_non_planar_face_errors():
         sbc(np.zeros((1, 3)), v, np.array([[0, -1, 1, 2]]))
 
 
+@pytest.mark.slow
 def test_float32_and_jit_vmap():
     v, faces = _l_hexagon_caps()
     rng = np.random.default_rng(4)
@@ -163,6 +164,7 @@ def test_float32_and_jit_vmap():
     np.testing.assert_allclose(_sbc(x, v, faces, batch_size=7), w64, atol=1e-13)
 
 
+@pytest.mark.slow
 def test_gradients():
     v, faces = _l_hexagon_caps()
     rng = np.random.default_rng(5)

@@ -229,6 +229,7 @@ def test_pose_matches_reference(l_prism, l_coords):
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-13 * l_prism.diagonal())
 
 
+@pytest.mark.slow
 def test_pose_gradients(l_prism, l_coords):
     _, t_vertex, k_face = l_coords
     v, t = np.asarray(l_prism.vertices), l_prism.triangles
@@ -242,6 +243,7 @@ def test_pose_gradients(l_prism, l_coords):
     assert np.all(np.isfinite(grad))
 
 
+@pytest.mark.slow
 def test_bind_deform_batched_float32_and_errors(l_prism):
     rng = np.random.default_rng(3)
     x = random_inside_l(rng, N_POINTS, margin=0.2)
@@ -280,7 +282,7 @@ def _face_data(cage):
     return faces, g
 
 
-@pytest.mark.parametrize("name", ["cube", "spot"])
+@pytest.mark.parametrize("name", ["cube", pytest.param("spot", marks=pytest.mark.slow)])
 def test_closed_form_hessians_match_autodiff(name):
     """The closed-form Hessians equal the forward-mode derivatives of the closed-form gradients
     (which the quadrature test validates), inside and outside the cage."""
