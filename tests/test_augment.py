@@ -114,6 +114,7 @@ def test_errors(spot_cage):
         augment.random_deformations(key, spot_cage, N, n_parts=500)
 
 
+@pytest.mark.slow
 def test_cli_writes_meshes(tmp_path, spot_cage):
     mesh, _ = shapes.spot()
     model, cage_path = tmp_path / "model.obj", tmp_path / "cage.obj"

@@ -46,6 +46,7 @@ def _quadrature_psi(x, v, tris, n=24):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_psi_matches_quadrature(l_prism):
     x = np.array([0.5, 0.4, 0.5])
     _, psi = green(x[None], l_prism.vertices, l_prism.triangles)
@@ -86,6 +87,7 @@ def test_on_the_cage_interior_limit(cube):
     np.testing.assert_allclose(near_phi, phi, atol=1e-4)  # C_v J_v.n ~ h log h near edges
 
 
+@pytest.mark.slow
 def test_exterior_continuous_across_faces(l_prism):
     """With the extension the deformation is continuous across the face a point exits by."""
     rng = np.random.default_rng(1)

@@ -201,6 +201,7 @@ def test_gradient_on_face_is_that_of_barycentric_coordinates(cube):
     np.testing.assert_allclose(jvp, fd, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_bind_deform_matches_function(spot):
     mesh, cage = spot
     b = cj.bind(mesh.vertices, cage, method="mvc", chunk_size=1000)

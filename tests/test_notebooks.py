@@ -27,7 +27,7 @@ def _run(path: Path, monkeypatch, small: bool, timeout: int):
 
 # the heavier notebooks run small in the slow set only (and full size there too), keeping the
 # default suite short
-_HEAVY = {"02_compare_coordinates", "03_cage_fitting", "05_systems"}
+_HEAVY = {"02_compare_coordinates", "03_cage_fitting", "04_augmentation", "05_systems"}
 _SMALL = [pytest.param(p, marks=pytest.mark.slow) if p.stem in _HEAVY else p for p in NOTEBOOKS]
 
 

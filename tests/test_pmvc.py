@@ -33,6 +33,7 @@ def test_positive_and_reproducing_in_non_convex_cage(l_prism):
     np.testing.assert_allclose(w @ v, x, atol=1e-12)  # symmetric directions: exact
 
 
+@pytest.mark.slow
 def test_equals_mvc_in_kernel_and_converges(l_prism):
     """In the kernel [0, 1]^2 x [0, 1] of the L-prism the whole cage is visible: PMVC = MVC up
     to the quadrature, whose error falls like 1/r^2 (measured: 6.1e-4, 1.5e-4, 3.8e-5 at

@@ -212,6 +212,7 @@ def _reference_deform(t_vertex, k_face, rest_vertices, deformed_vertices, triang
     return jnp.linalg.solve(mat, (ty + ky)[..., None])[..., 0]
 
 
+@pytest.mark.slow
 def test_pose_matches_reference(l_prism, l_coords):
     """The GEMM pose equals the per-point einsums it replaced, to rounding, also under a vmap."""
     _, t_vertex, k_face = l_coords
@@ -305,6 +306,7 @@ def test_closed_form_hessians_match_autodiff(name):
     np.testing.assert_allclose(sym, np.swapaxes(sym, -1, -2), rtol=0, atol=1e-10 * np.abs(sym).max())
 
 
+@pytest.mark.slow
 def test_bind_gradients_wrt_points(cube):
     """Binding is differentiable in the query points (reverse mode through the closed-form
     Hessians), with finite gradients on faces, edges and vertices."""
