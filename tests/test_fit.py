@@ -203,7 +203,7 @@ def _errors(res, truth, posed, cage):
             _hausdorff(res.points, posed) / cage.diagonal())
 
 
-@pytest.mark.parametrize("noise", [0.0, 0.002])
+@pytest.mark.parametrize("noise", [0.0, pytest.param(0.002, marks=pytest.mark.slow)])
 def test_scan_recovers_known_cage_from_shuffled_cloud(scan_case, noise):
     cage, binding, truth, posed, cloud, rng = scan_case
     rest_err = np.linalg.norm(truth - np.asarray(cage.vertices), axis=1).mean() / cage.diagonal()

@@ -103,6 +103,7 @@ def test_exterior_continuous_across_faces(l_prism):
     np.testing.assert_allclose(out[0], out[1], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_similarity_exact_and_affine_not(l_prism):
     rng = np.random.default_rng(2)
     x = np.concatenate([random_inside_l(rng, 30), rng.uniform(-1, 3, size=(30, 3))])

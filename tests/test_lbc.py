@@ -117,7 +117,7 @@ def _harmonic(v, t, bi, bv):
     return out
 
 
-@pytest.mark.parametrize("name", ["box", "l_prism"])
+@pytest.mark.parametrize("name", ["box", pytest.param("l_prism", marks=pytest.mark.slow)])
 def test_properties_at_mesh_vertices(name):
     cage, v, t, bi, bv, setup = _setup(name)
     w, report = _solved(name)

@@ -70,6 +70,7 @@ def test_reproduction_and_partition_inside_and_outside(name):
     np.testing.assert_allclose(w @ cage.vertices, x, atol=1e-10 * np.linalg.norm(span))
 
 
+@pytest.mark.slow
 def test_positive_inside_convex_and_negative_in_l(cube, l_prism):
     rng = np.random.default_rng(2)
     w = mvc(random_inside_box(rng, -1, 1, 100), cube.vertices, cube.triangles)

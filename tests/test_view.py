@@ -319,6 +319,15 @@ def _screenshot(page, editor, settle: float = 1.0) -> np.ndarray:
     return last
 
 
+def _screenshot_until(page, editor, done, timeout: float = 30.0) -> np.ndarray:
+    """Settled pictures until `done(picture)` holds or `timeout` seconds pass (the last one then)."""
+    deadline = time.monotonic() + timeout
+    image = _screenshot(page, editor)
+    while not done(image) and time.monotonic() < deadline:
+        image = _screenshot(page, editor, settle=0.5)
+    return image
+
+
 def _foreground(image: np.ndarray) -> np.ndarray:
     """Pixels that differ from the (white) background."""
     return np.abs(image - 255).sum(axis=2) > 30
@@ -379,7 +388,8 @@ def test_browser_picture_changes_only_where_the_model_moved(editor, page, spot):
     editor.select(head)
     editor.transform(translation=[0.0, 0.12 * cage.diagonal(), 0.0])
     editor.select([])  # no gizmo in the picture
-    after = _screenshot(page, editor)
+    # on a busy machine the update can reach the page after a first settled picture: wait for it
+    after = _screenshot_until(page, editor, lambda im: (np.abs(im - before).sum(axis=2) > 30).sum() > 500)
     np.testing.assert_allclose(
         editor.deformed_model,
         np.asarray(editor.binding.deform(editor.deformed_cage)),
@@ -399,8 +409,9 @@ def test_browser_picture_changes_only_where_the_model_moved(editor, page, spot):
     still = _raster(uv0, mesh.faces, 0) & ~where_moved  # the part of the model that stayed
     assert still.sum() > 1000 and (changed & still).sum() < 0.01 * still.sum()
     editor.reset()
-    back = _screenshot(page, editor)
-    assert (np.abs(back - before).sum(axis=2) > 30).sum() < 0.01 * changed.sum()
+    limit = 0.01 * changed.sum()
+    back = _screenshot_until(page, editor, lambda im: (np.abs(im - before).sum(axis=2) > 30).sum() < limit)
+    assert (np.abs(back - before).sum(axis=2) > 30).sum() < limit
 
 
 @pytest.mark.slow
