@@ -138,9 +138,11 @@ def _check_against_binding(args, binding) -> None:
             f"--method {args.method} contradicts the binding {args.binding}, made with {binding.method} "
             "(leave out --method, or bind again)"
         )
-    stored = binding.options_dict
+    from ._binding import _json_safe
+
+    stored = {k: _json_safe(v) for k, v in binding.options_dict.items()}
     for key, value in parse_method_options(binding.method, args.option).items():
-        if stored.get(key) != value:
+        if stored.get(key) != _json_safe(value):
             raise BindingError(
                 f"-O {key}={value} contradicts the binding {args.binding}, made with "
                 f"{key}={stored.get(key)!r} (leave out -O, or bind again)"

@@ -133,7 +133,45 @@ class Option:
             return self.convert(name, value, method)
         if t is str:
             return self.convert(name, text.strip(), method)
-        self._fail(name, text, method, " (this option cannot be set from the command line)")
+        self._fail(name, text, method, f" (set its fields instead: {name}.FIELD=VALUE)"
+                   if _config_fields(t) else " (this option cannot be set from the command line)")
+
+    def parse_fields(self, name: str, texts: Mapping[str, str], method: str | None = None):
+        """A structured option built from command-line field values (`name.field=text`), each
+        parsed by the type of that field's default."""
+        defaults = _config_fields(self.type)
+        where = f"option {name!r}" + (f" of method {method!r}" if method else "")
+        if not defaults:
+            raise OptionError(f"{where} has no fields to set")
+        unknown = sorted(set(texts) - set(defaults))
+        if unknown:
+            raise OptionError(f"{where}: unknown field(s) {unknown}; allowed: {', '.join(defaults)}")
+        values = {}
+        for field_name, text in texts.items():
+            default = defaults[field_name]
+            field_option = Option(default, float if default is None else option_from_default(default).type)
+            values[field_name] = field_option.parse(f"{name}.{field_name}", text, method)
+        try:
+            return self.convert(name, self.type(**values), method)
+        except (TypeError, ValueError) as e:
+            if isinstance(e, OptionError):
+                raise
+            raise OptionError(f"{where}: {e}") from None
+
+
+def _config_fields(cls) -> dict[str, Any]:
+    """`field name -> default` of a config class (a dataclass or `eqx.Module`) whose fields are
+    all plain scalars with defaults; empty for anything else."""
+    import dataclasses
+
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        return {}
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is dataclasses.MISSING or not (f.default is None or type(f.default) in (bool, int, float, str)):
+            return {}
+        out[f.name] = f.default
+    return out
 
 
 def option_from_default(default) -> Option:
@@ -264,12 +302,27 @@ class Method:
         }
 
     def parse_options(self, pairs: Mapping[str, str]) -> dict[str, Any]:
-        """Command-line `name -> text` options parsed by their declared types (not defaulted)."""
-        unknown = sorted(set(pairs) - set(self.options))
+        """Command-line `name -> text` options parsed by their declared types (not defaulted).
+
+        A structured option (a config class such as `NewtonConfig`) is set field by field with
+        dotted names: `config.max_steps=20` gives `config=NewtonConfig(max_steps=20)`."""
+        plain = {k: v for k, v in pairs.items() if "." not in k}
+        fields: dict[str, dict[str, str]] = {}
+        for key, text in pairs.items():
+            if "." in key:
+                head, _, tail = key.partition(".")
+                fields.setdefault(head, {})[tail] = text
+        unknown = sorted(set(plain) - set(self.options))
+        unknown += sorted(f"{h}.{f}" for h, fs in fields.items() if h not in self.options for f in fs)
         if unknown:
             allowed = ", ".join(sorted(self.options)) or "none"
             raise OptionError(f"unknown option(s) {unknown} for method {self.name!r}; allowed: {allowed}")
-        return {k: self.options[k].parse(k, text, self.name) for k, text in pairs.items()}
+        out = {k: self.options[k].parse(k, text, self.name) for k, text in plain.items()}
+        for head, texts in fields.items():
+            if head in out:
+                raise OptionError(f"option {head!r} of method {self.name!r} given both whole and by field")
+            out[head] = self.options[head].parse_fields(head, texts, self.name)
+        return out
 
     def describe(self) -> dict[str, Any]:
         """Name, summary, reference, options (default and what is allowed) and properties as plain data."""

@@ -91,6 +91,20 @@ def test_option_parsing_from_text():
         pmvc.parse_options({"batch_size": "2.5"})
     with pytest.raises(cj.OptionError, match="cannot be set from the command line"):
         cj.get_method("harmonic").parse_options({"embedding": "mesh.msh"})
+    # a structured option, set field by field
+    mec = cj.get_method("mec")
+    parsed = mec.parse_options({"config.max_steps": "20", "config.tol": "1e-8", "prior": "eq19"})
+    assert parsed == {"config": cj.coordinates.NewtonConfig(max_steps=20, tol=1e-8), "prior": "eq19"}
+    with pytest.raises(cj.OptionError, match=r"unknown field\(s\) \['steps'\]; allowed: tol, max_steps"):
+        mec.parse_options({"config.steps": "3"})
+    with pytest.raises(cj.OptionError, match="'config.max_steps'.*'2.5'.*an integer"):
+        mec.parse_options({"config.max_steps": "2.5"})
+    with pytest.raises(cj.OptionError, match="max_steps must be >= 1"):
+        mec.parse_options({"config.max_steps": "0"})
+    with pytest.raises(cj.OptionError, match="set its fields instead: config.FIELD=VALUE"):
+        mec.parse_options({"config": "fast"})
+    with pytest.raises(cj.OptionError, match=r"unknown option\(s\) \['colour.red'\]"):
+        mec.parse_options({"colour.red": "1"})
     # one default per option, in one place: bind stores exactly the declared defaults
     b = cj.bind(np.zeros((1, 3)), shapes.cube(), method="pmvc", n_directions=600)
     assert b.options_dict == {**pmvc.defaults, "n_directions": 600}

@@ -221,10 +221,11 @@ def test_cli_bad_input_one_line(files, existing, tmp_path, case, fragments):
     elif case == "n_directions":
         proc = run_cli("bind", model, cage, "-o", existing, "-m", "pmvc", "-O", "n_directions=abc")
     elif case == "solver":  # a check inside a compiled solve: one line too, no traceback
-        far = tmp_path / "far.obj"
-        cj.save_mesh(far, np.array([[5.0, 0.0, 0.0], [0.1, 0.0, 0.0]]), np.zeros((0, 3), int))
-        cj.save_cage(tmp_path / "cube.obj", shapes.cube())
-        proc = run_cli("bind", far, tmp_path / "cube.obj", "-o", existing, "-m", "mec")
+        inside = tmp_path / "inside.obj"
+        cj.save_mesh(inside, np.array([[0.5, 0.3, 0.0], [0.1, 0.0, 0.0]]), np.zeros((0, 3), int))
+        cj.save_cage(tmp_path / "cube.obj", shapes.cube())  # one Newton step cannot converge
+        proc = run_cli("bind", inside, tmp_path / "cube.obj", "-o", existing, "-m", "mec", "-O",
+                       "config.max_steps=1")  # fmt: skip
     else:
         proc = run_cli("bind", model, cage, "-o", existing, "-O", "colour=red")
     assert_one_line_error(proc, *fragments)

@@ -133,19 +133,25 @@ def test_global_method_into_folder(tmp_path, cube, deformed):
 
 
 RSS_SCRIPT = """
-import json, resource, sys
+import json, sys
 import numpy as np, trimesh
 import cagejax as cj
-from cagejax import embedding
+
+
+def peak_rss_mb():  # this process's own high-water mark (getrusage would report the parent's
+    # peak here: Linux carries ru_maxrss over exec)
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
 
 sphere = trimesh.creation.icosphere(subdivisions=2)  # 162 vertices, 320 triangles
 cage = cj.Cage(np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces, np.int32))
 n = 2_000_000
 pts = np.random.default_rng(0).uniform(-0.55, 0.55, (n, 3)).astype(np.float32)
 folder = sys.argv[1]
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+base = peak_rss_mb()
 b = cj.bind(pts, cage, "mvc", out=folder, chunk_size=8192)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+peak = peak_rss_mb()
 deformed = np.asarray(cage.vertices) * np.array([1.2, 0.9, 1.0], np.float32)
 sample = np.arange(0, n, 997)
 memory = cj.bind(pts[sample], cage, "mvc")
