@@ -41,7 +41,7 @@ def main() -> None:
     args = p.parse_args()
     import cagejax as cj
     from cagejax import shapes
-    from cagejax._cli_core import demo_deformed_cage
+    from cagejax.cli._core import demo_deformed_cage
 
     repeat = 1 if args.smoke else args.repeat
     methods = ["mvc"] if args.smoke else ["mvc", "somigliana"]

@@ -9,7 +9,7 @@ import pytest
 
 import cagejax as cj
 from cagejax import shapes
-from cagejax._cli_core import demo_deformed_cage
+from cagejax.cli._core import demo_deformed_cage
 from cagejax.cli import main
 
 
@@ -127,7 +127,7 @@ def test_cli_typed_option_is_refused_before_work(files, existing):
 
 
 def test_cli_options_parse_by_declared_type():
-    from cagejax._cli_core import parse_method_options
+    from cagejax.cli._core import parse_method_options
 
     options = parse_method_options("green", ["exterior=no", "batch-size=64", "eps=none"])
     assert options == {"exterior": False, "batch_size": 64, "eps": None}  # not the string "no"
@@ -234,7 +234,7 @@ def test_cli_bad_input_one_line(files, existing, tmp_path, case, fragments):
 
 def test_cli_interrupt_prints_one_line_and_exits_130(files, existing):
     script = (
-        "import sys, cagejax, cagejax._cli_core as core\n"
+        "import sys, cagejax, cagejax.cli._core as core\n"
         "def interrupted(*a, **k):\n    raise KeyboardInterrupt\n"
         "cagejax.bind = interrupted\n"
         "from cagejax.cli import main\n"

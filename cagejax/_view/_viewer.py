@@ -96,7 +96,7 @@ def _as_cage(cage) -> Cage:
 
 def _parse_option_text(text: str, method: str) -> dict:
     """The panel's `key=value, key=value` options of `method`, parsed like the command line's."""
-    from .._cli_core import parse_method_options
+    from ..cli._core import parse_method_options
 
     pairs = [p.strip() for p in text.replace(";", ",").split(",") if p.strip()]
     return parse_method_options(method, pairs)

@@ -12,8 +12,8 @@ from pathlib import Path
 
 # Modules that add subcommands: each defines `register(subparsers)`, whose parsers set
 # `func=callable(args) -> int`.
-_SUBCOMMAND_MODULES = ["cagejax._cli_core", "cagejax._cli_cage", "cagejax._cli_augment", "cagejax._cli_view",
-                       "cagejax._cli_animate"]
+_SUBCOMMAND_MODULES = ["cagejax.cli._core", "cagejax.cli._cage", "cagejax.cli._augment", "cagejax.cli._view",
+                       "cagejax.cli._animate"]
 
 FLOAT32_HELP = "compute in float32 (default float64); accepted before or after the subcommand"
 NO_CACHE_HELP = (
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from jax.errors import JaxRuntimeError
 
-    from ._errors import CagejaxError
+    from .._errors import CagejaxError
 
     # a check failing inside a host callback is reported below in one line: not also logged
     logging.getLogger("jax._src.callback").setLevel(logging.CRITICAL)

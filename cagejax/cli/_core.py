@@ -12,7 +12,7 @@ import numpy as np
 def parse_method_options(method: str, pairs: list[str] | None) -> dict:
     """`-O KEY=VALUE` options of `method`, each parsed by its declared type (`OptionError`
     naming the option, the value and what is allowed). Also checks that `method` exists."""
-    from . import OptionError, get_method
+    from .. import OptionError, get_method
 
     m = get_method(method)
     texts = {}
@@ -42,7 +42,7 @@ def _add_bind_arguments(p, *, default_method: str | None = "mvc"):
 
 
 def _load_rest(args):
-    from . import load_cage, load_mesh
+    from .. import load_cage, load_mesh
 
     mesh = load_mesh(args.model)
     cage = load_cage(args.cage, fix_orientation=args.fix_orientation)
@@ -50,7 +50,7 @@ def _load_rest(args):
 
 
 def _bind(args, mesh, cage, options):
-    from . import bind
+    from .. import bind
 
     start = time.perf_counter()
     binding = bind(
@@ -67,7 +67,7 @@ def _bind(args, mesh, cage, options):
 
 
 def _cmd_methods(args) -> int:
-    from . import methods
+    from .. import methods
 
     rows = [m.describe() for m in methods().values()]
     if args.json:
@@ -97,7 +97,7 @@ def _cmd_methods(args) -> int:
 
 
 def _cmd_bind(args) -> int:
-    from ._io import check_output_path
+    from .._io import check_output_path
 
     check_output_path(args.output)
     options = parse_method_options(args.method, args.option)
@@ -109,8 +109,8 @@ def _cmd_bind(args) -> int:
 
 
 def _load_deformed(path, rest):
-    from . import CageError
-    from ._io import _read_polygons, _split_faces
+    from .. import CageError
+    from .._io import _read_polygons, _split_faces
 
     vertices, faces = _read_polygons(path)
     if vertices.shape != tuple(rest.vertices.shape):
@@ -131,14 +131,14 @@ def _load_deformed(path, rest):
 
 def _check_against_binding(args, binding) -> None:
     """`--method` and `-O` given with `--binding` must agree with how the binding was made."""
-    from . import BindingError
+    from .. import BindingError
 
     if args.method is not None and args.method != binding.method:
         raise BindingError(
             f"--method {args.method} contradicts the binding {args.binding}, made with {binding.method} "
             "(leave out --method, or bind again)"
         )
-    from ._binding import _json_safe
+    from .._binding import _json_safe
 
     stored = {k: _json_safe(v) for k, v in binding.options_dict.items()}
     for key, value in parse_method_options(binding.method, args.option).items():
@@ -150,8 +150,8 @@ def _check_against_binding(args, binding) -> None:
 
 
 def _cmd_deform(args) -> int:
-    from . import BindingError, SolverError, load_binding, save_mesh
-    from ._io import check_output_path
+    from .. import BindingError, SolverError, load_binding, save_mesh
+    from .._io import check_output_path
 
     check_output_path(args.output)
     if args.binding is None:
@@ -209,8 +209,8 @@ def demo_deformed_cage(rest_vertices: np.ndarray) -> np.ndarray:
 
 
 def _cmd_demo(args) -> int:
-    from . import SolverError, bind, save_cage, save_mesh, shapes
-    from ._io import atomic_output, check_output_path
+    from .. import SolverError, bind, save_cage, save_mesh, shapes
+    from .._io import atomic_output, check_output_path
 
     out_dir = check_output_path(args.output, folder=True)
     options = parse_method_options(args.method, args.option)  # before anything is computed or written
@@ -223,7 +223,7 @@ def _cmd_demo(args) -> int:
     if not np.all(np.isfinite(posed)):
         raise SolverError("deformation produced non-finite vertices")
     rest_err = float(np.abs(np.asarray(binding.deform(cage.vertices)) - mesh.vertices).max())
-    from .viz import render_deformation
+    from ..viz import render_deformation
 
     out_dir.mkdir(parents=True, exist_ok=True)  # only now that everything is computed
     save_mesh(out_dir / "spot_deformed.obj", posed, mesh.faces)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import sys
 import time
 
-from ._cli_core import _add_bind_arguments, _bind, _check_against_binding, _load_rest, parse_method_options
+from ._core import _add_bind_arguments, _bind, _check_against_binding, _load_rest, parse_method_options
 
 
 def _cmd_view(args) -> int:
-    from . import BindingError, OptionError, load_binding
-    from ._view import view
+    from .. import BindingError, OptionError, load_binding
+    from .._view import view
 
     if args.port is not None and not 0 < args.port < 65536:
         raise OptionError(f"--port must be in 1..65535, got {args.port}")

@@ -37,9 +37,9 @@ def _format(value) -> str:
 
 
 def run(args) -> int:
-    from . import OptionError, load_mesh, save_cage
-    from ._io import check_output_path, write_text_atomic
-    from .cages import generate, quality
+    from .. import OptionError, load_mesh, save_cage
+    from .._io import check_output_path, write_text_atomic
+    from ..cages import generate, quality
 
     def say(msg: str) -> None:
         if not args.quiet:

@@ -10,10 +10,10 @@ from pathlib import Path
 def _cmd_augment(args) -> int:
     import jax
 
-    from . import OptionError, bind, load_cage, load_mesh
-    from ._cli_core import parse_method_options
-    from ._io import check_output_path
-    from .augment import KINDS, write_augmented
+    from .. import OptionError, bind, load_cage, load_mesh
+    from ._core import parse_method_options
+    from .._io import check_output_path
+    from ..augment import KINDS, write_augmented
 
     if args.n < 1:
         raise OptionError(f"-n must be a positive integer, got {args.n}")

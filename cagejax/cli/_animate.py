@@ -9,9 +9,9 @@ import time
 def _cmd_animate(args) -> int:
     import numpy as np
 
-    from ._animate import AnimationError, animate, check_animation_output, save_animation
-    from ._cli_core import _bind, _load_deformed, _load_rest, parse_method_options
-    from ._errors import OptionError
+    from .._animate import AnimationError, animate, check_animation_output, save_animation
+    from ._core import _bind, _load_deformed, _load_rest, parse_method_options
+    from .._errors import OptionError
 
     if args.frames < 1:
         raise OptionError(f"--frames must be a positive integer, got {args.frames}")
@@ -49,7 +49,7 @@ def _cmd_animate(args) -> int:
 
 
 def register(sub) -> None:
-    from ._cli_core import _add_bind_arguments
+    from ._core import _add_bind_arguments
 
     p = sub.add_parser(
         "animate", help="animate a model along keyframe cages (.glb or a folder of OBJ frames)"
