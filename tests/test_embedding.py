@@ -37,13 +37,13 @@ def test_tetrahedralize_resolution_knob(tmp_path, monkeypatch):
     # deterministic: what reaches fTetWild, and the invariants of the mesh it returns
     c = cage("cube")
     calls = []
-    real = emb._ftetwild
+    real = emb._tetrahedralize._ftetwild
 
     def recording(*args, **kwargs):
         calls.append(kwargs)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(emb, "_ftetwild", recording)
+    monkeypatch.setattr(emb._tetrahedralize, "_ftetwild", recording)
     monkeypatch.chdir(tmp_path)
     V, T = emb.tetrahedralize(c, max_volume=0.0015)  # a regular tet of edge 0.2366 (= 0.068 diag)
     assert calls[0]["edge_length_abs"] == pytest.approx((6 * np.sqrt(2) * 0.0015) ** (1 / 3))
@@ -51,7 +51,7 @@ def test_tetrahedralize_resolution_knob(tmp_path, monkeypatch):
     assert emb.tet_volumes(V, T).min() > 0
     assert 0.9 * 8.0 < emb.tet_volumes(V, T).sum() <= 8.0 + 1e-9  # inside the (convex) cube, filling it
     calls.clear()
-    monkeypatch.setattr(emb, "_ftetwild", lambda *a, **k: calls.append(k) or real(*a, **k))
+    monkeypatch.setattr(emb._tetrahedralize, "_ftetwild", lambda *a, **k: calls.append(k) or real(*a, **k))
     emb.tetrahedralize(c, edge_length_fac=0.3)
     assert calls[0]["edge_length_fac"] == 0.3 and calls[0]["edge_length_abs"] == 0.0
     assert list(tmp_path.iterdir()) == []  # nothing written to the working directory

@@ -1,0 +1,87 @@
+"""The tet mesh and Dirichlet data an energy-based coordinate type is solved with, and its options."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._cage import Cage
+from .._registry import Option, choice, real
+from ._boundary import DEFAULT_BOUNDARY_TOL, boundary_conditions, check_boundary_covered, conform_embedding
+from ._errors import EmbeddingError
+from ._locate import locate
+from ._tetrahedralize import _insert_point, tetrahedralize
+
+
+def prepare_embedding(
+    cage: Cage,
+    embedding=None,
+    *,
+    handles=None,
+    edge_length_fac: float = 0.05,
+    max_volume: float | None = None,
+    rel_tol: float = 1e-8,
+    boundary_tol: float | None = None,
+):
+    """The tet mesh and Dirichlet data an energy-based coordinate type is solved with.
+
+    `embedding` is `None` (mesh with `tetrahedralize`) or a given `(tet_vertices, tets)`, made
+    to conform to the cage by `conform_embedding` (`boundary_tol`); extra
+    point `handles (h, 3)` strictly inside are inserted as mesh vertices (tets split around them)
+    and get Kronecker columns `c .. c + h - 1`. Checks that every cage vertex is a mesh vertex
+    and every boundary vertex is on the cage.
+
+    **Returns:** `(tet_vertices, tets, boundary_indices, boundary_values (b, c + h))`.
+    """
+    if embedding is None:
+        V, T = tetrahedralize(cage, edge_length_fac=edge_length_fac, max_volume=max_volume)
+    else:
+        V, T = conform_embedding(cage, embedding, boundary_tol=boundary_tol)
+    c = cage.n_vertices
+    handle_ids = np.zeros(0, dtype=np.int64)
+    if handles is not None:
+        H = np.asarray(handles, dtype=np.float64).reshape(-1, 3)
+        ids = []
+        for h in H:
+            try:
+                _, lam = locate(h[None, :], V, T, rel_tol=0.0)
+            except EmbeddingError:
+                lam = np.zeros((1, 4))
+            if lam.min() <= 1e-9:
+                raise EmbeddingError(f"handle {h.tolist()} is not strictly inside the embedding")
+            V, T, q = _insert_point(V, T, h)
+            ids.append(q)
+        handle_ids = np.asarray(ids, dtype=np.int64)
+    bi, bv = boundary_conditions(V, T, cage, rel_tol=rel_tol)
+    missing = np.flatnonzero(bv.max(axis=0, initial=0.0) < 1.0 - 1e-12) if len(bv) else np.arange(c)
+    if len(missing):
+        raise EmbeddingError(f"cage vertices {missing[:10].tolist()} are not vertices of the embedding")
+    check_boundary_covered(T, bi)
+    if len(handle_ids):
+        bv = np.concatenate([bv, np.zeros((len(bv), len(handle_ids)))], axis=1)
+        hv = np.concatenate([np.zeros((len(handle_ids), c)), np.eye(len(handle_ids))], axis=1)
+        bi = np.concatenate([bi, handle_ids])
+        bv = np.concatenate([bv, hv])
+        order = np.argsort(bi)
+        bi, bv = bi[order], bv[order]
+    return V, T, bi, bv
+
+
+def _embedding_pair(v) -> bool:
+    return len(v) == 2
+
+
+def _points_array(v) -> bool:
+    a = np.asarray(v, dtype=np.float64)
+    return a.size > 0 and a.size % 3 == 0 and bool(np.all(np.isfinite(a)))
+
+
+#: The options of the tet-mesh coordinate types (harmonic, bbw; lbc takes the first two).
+EMBEDDING_OPTIONS = {
+    "embedding": Option(None, (tuple, list), _embedding_pair, "(tet_vertices, tets) pair"),
+    "boundary_tol": real(DEFAULT_BOUNDARY_TOL, 0.0),
+    "edge_length_fac": real(0.05, 0.0, 1.0, open_low=True, open_high=True),
+    "max_volume": real(None, 0.0, open_low=True),
+    "outside": choice("error", ("error", "clamp")),
+}
+#: Extra point handles of bbw: an `(h, 3)` array.
+HANDLES = Option(None, object, _points_array, "(h, 3) array of finite points")
