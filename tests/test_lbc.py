@@ -11,14 +11,13 @@ from cagejax.coordinates._lbc import (
     LBCConfig,
     LBCError,
     affine_projection,
-    gradient_coefficients,
     heat_geodesics,
     lbc_energy,
     locality_weights,
     prepare_lbc,
     solve_lbc,
-    stiffness_matrix,
 )
+from cagejax.embedding import p1_gradients, stiffness_matrix
 
 KUHN = [(0, 1, 3, 7), (0, 1, 5, 7), (0, 2, 3, 7), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 6, 7)]
 
@@ -108,8 +107,8 @@ def _harmonic(v, t, bi, bv):
     """Harmonic coordinates by a sparse FEM solve (independent reference)."""
     import scipy.sparse.linalg as spla
 
-    coef, vol = gradient_coefficients(v, t)
-    k = stiffness_matrix(coef, vol, t, len(v))
+    vol, grads = p1_gradients(v, t)
+    k = stiffness_matrix(vol, grads, t, len(v))
     free = np.setdiff1d(np.arange(len(v)), bi)
     out = np.zeros((len(v), bv.shape[1]))
     out[bi] = bv

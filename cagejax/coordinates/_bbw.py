@@ -22,7 +22,7 @@ from .. import embedding as emb
 from .._cage import Cage
 from .._lbs import lbs_pose_translations
 from .._qp import BoxQP, box_qp_solve
-from .._registry import Method, MethodProperties, Option, positive_int, register
+from .._registry import Option, positive_int
 
 
 def bilaplacian(tet_vertices, tets) -> sp.csr_matrix:
@@ -116,42 +116,26 @@ def bbw_pose(binding, deformed_vertices, deformed_handles=None) -> Float[Array, 
                                  rest.astype(dtype), deformed.astype(dtype))  # fmt: skip
 
 
-def _compute(points, cage, *, embedding=None, handles=None, edge_length_fac=0.05, max_volume=None,
-             outside="error", normalize=True, max_iter=100, boundary_tol=None, progress=False):  # fmt: skip
-    if embedding is not None:
-        embedding = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol)
-    W, (V, T, Wm) = bbw(points, cage, embedding=embedding, handles=handles, edge_length_fac=edge_length_fac,
-                        max_volume=max_volume, outside=outside, normalize=normalize, max_iter=max_iter,
-                        progress=progress, return_embedding=True)  # fmt: skip
-    out = {"weights": W, "tet_vertices": jnp.asarray(V), "tets": jnp.asarray(T, dtype=jnp.int32), "mesh_weights": Wm}
-    if handles is not None:
-        H = jnp.asarray(np.asarray(handles, dtype=np.float64).reshape(-1, 3))
+_mesh_compute = emb.mesh_compute(bbw)
+
+
+def _compute(points, cage, **options):
+    out = _mesh_compute(points, cage, **options)
+    if options.get("handles") is not None:
+        H = jnp.asarray(np.asarray(options["handles"], dtype=np.float64).reshape(-1, 3))
         out["handles"] = H
         out["handle_mvc"] = _cage_mvc(cage, H)
     return out
 
 
-register(
-    Method(
-        name="bbw",
-        summary="Bounded biharmonic weights: box-constrained biharmonic QP on a tet mesh, LBS posing",
-        reference="Jacobson, Baran, Popović, Sorkine 2011",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=False,
-            positive=True,
-            pointwise=False,
-            closed_form=False,
-            faces="tri-quad",
-            exterior=False,
-            smoothness="C0 (piecewise linear on the tet mesh)",
-            needs_embedding=True,
-            differentiable=False,
-        ),
-        compute=_compute,
-        progress=True,
-        pose=bbw_pose,
-        options={**emb.EMBEDDING_OPTIONS, "handles": emb.HANDLES, "normalize": Option(True, bool),
-                 "max_iter": positive_int(100)},  # fmt: skip
-    )
+emb.register_embedding_method(
+    "bbw",
+    summary="Bounded biharmonic weights: box-constrained biharmonic QP on a tet mesh, LBS posing",
+    reference="Jacobson, Baran, Popović, Sorkine 2011",
+    compute=_compute,
+    options={**emb.EMBEDDING_OPTIONS, "handles": emb.HANDLES, "normalize": Option(True, bool),
+             "max_iter": positive_int(100)},  # fmt: skip
+    linear_precision=False,
+    progress=True,
+    pose=bbw_pose,
 )

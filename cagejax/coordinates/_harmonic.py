@@ -12,13 +12,11 @@ move to the device (`bind(..., devices=...)` places them split over the devices)
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .. import embedding as emb
 from .._cage import Cage
-from .._registry import Method, MethodProperties, register
 
 
 def harmonic_mesh_weights(tet_vertices, tets, boundary_indices, boundary_values) -> Float[Array, "m k"]:
@@ -61,33 +59,10 @@ def harmonic(
     return W
 
 
-def _compute(points, cage, *, embedding=None, edge_length_fac=0.05, max_volume=None, outside="error",
-             boundary_tol=None):  # fmt: skip
-    if embedding is not None:
-        embedding = emb.conform_embedding(cage, embedding, boundary_tol=boundary_tol)
-    W, (V, T, H) = harmonic(points, cage, embedding=embedding, edge_length_fac=edge_length_fac,
-                            max_volume=max_volume, outside=outside, return_embedding=True)  # fmt: skip
-    return {"weights": W, "tet_vertices": jnp.asarray(V), "tets": jnp.asarray(T, dtype=jnp.int32), "mesh_weights": H}
-
-
-register(
-    Method(
-        name="harmonic",
-        summary="Harmonic coordinates: FEM Dirichlet solve on a tet mesh of the cage interior",
-        reference="Joshi, Meyer, DeRose, Green, Sanocki 2007",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=True,
-            positive=True,
-            pointwise=False,
-            closed_form=False,
-            faces="tri-quad",
-            exterior=False,
-            smoothness="C0 (piecewise linear on the tet mesh)",
-            needs_embedding=True,
-            differentiable=False,
-        ),
-        compute=_compute,
-        options={**emb.EMBEDDING_OPTIONS},
-    )
+emb.register_embedding_method(
+    "harmonic",
+    summary="Harmonic coordinates: FEM Dirichlet solve on a tet mesh of the cage interior",
+    reference="Joshi, Meyer, DeRose, Green, Sanocki 2007",
+    compute=emb.mesh_compute(harmonic),
+    options={**emb.EMBEDDING_OPTIONS},
 )

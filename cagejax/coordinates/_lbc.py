@@ -32,11 +32,12 @@ import scipy.sparse.linalg as spla
 from jax.experimental import sparse as jsparse
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from .. import embedding as emb
 from .._admm import ADMMConfig, ADMMReport, TVProblem, host_solver, solve_tv
 from .._cage import Cage
 from .._errors import CagejaxError
 from .._progress import solver_progress
-from .._registry import Method, MethodProperties, Option, choice, positive_int, real, register
+from .._registry import Option, choice, positive_int, real
 
 LBCConfig = ADMMConfig
 SCHEMES = ("constant", "linear", "square", "sqrt")
@@ -53,38 +54,22 @@ class LBCError(CagejaxError):
 # Host-side FEM data
 
 
-def gradient_coefficients(vertices: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Integrated gradients `vol_f * grad(phi_k)` `(m, 4, 3)` of the P1 hat functions, and `vol (m,)`."""
-    p = vertices[tets]  # (m, 4, 3)
-    edges = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=1)  # rows
-    det = np.linalg.det(edges)
-    vol = np.abs(det) / 6.0
+def _p1_gradients(vertices: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unsigned volumes `(m,)` and hat-function gradients `(m, 4, 3)` (`embedding.p1_gradients`:
+    either orientation); `LBCError` for degenerate tets."""
+    signed, grads = emb.p1_gradients(vertices, tets)
+    vol = np.abs(signed)
     scale = np.max(np.abs(vertices.max(0) - vertices.min(0))) if len(vertices) else 1.0
     tiny = 1e-14 * scale**3
     if np.any(vol <= tiny):
         bad = np.flatnonzero(vol <= tiny)
         raise LBCError(f"degenerate (zero-volume) tets in the embedding: {bad[:10].tolist()}")
-    # grad(phi_1..3) are the columns of inv(edges) (edges @ grad = e_k); grad(phi_0) = -sum
-    inv = np.linalg.inv(edges)  # (m, 3, 3): inv[:, :, k] = grad phi_{k+1}
-    g123 = np.transpose(inv, (0, 2, 1))
-    grads = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
-    return grads * vol[:, None, None], vol
-
-
-def stiffness_matrix(coef: np.ndarray, vol: np.ndarray, tets: np.ndarray, n: int) -> sp.csr_matrix:
-    """P1 stiffness `K_ij = sum_f vol_f grad(phi_i) . grad(phi_j)` (= -cotangent Laplacian)."""
-    local = np.einsum("mid,mjd->mij", coef, coef) / vol[:, None, None]
-    rows = np.repeat(tets, 4, axis=1).ravel()
-    cols = np.tile(tets, (1, 4)).ravel()
-    return sp.csr_matrix((local.ravel(), (rows, cols)), shape=(n, n))
+    return vol, grads
 
 
 def gradient_gram(coef: np.ndarray, tets: np.ndarray, n: int) -> sp.csr_matrix:
     """`G^T G` of the integrated gradient operator `G (3m, n)`."""
-    local = np.einsum("mid,mjd->mij", coef, coef)
-    rows = np.repeat(tets, 4, axis=1).ravel()
-    cols = np.tile(tets, (1, 4)).ravel()
-    return sp.csr_matrix((local.ravel(), (rows, cols)), shape=(n, n))
+    return emb.assemble(tets, np.einsum("mid,mjd->mij", coef, coef), n)
 
 
 def heat_geodesics(vertices: ArrayLike, tets: ArrayLike, sources: ArrayLike) -> np.ndarray:
@@ -98,8 +83,9 @@ def heat_geodesics(vertices: ArrayLike, tets: ArrayLike, sources: ArrayLike) -> 
     t_ = np.asarray(tets, dtype=np.int64)
     src = np.asarray(sources, dtype=np.int64)
     n = len(v)
-    coef, vol = gradient_coefficients(v, t_)
-    stiff = stiffness_matrix(coef, vol, t_, n)
+    vol, grads = _p1_gradients(v, t_)
+    coef = grads * vol[:, None, None]
+    stiff = emb.stiffness_matrix(vol, grads, t_, n)
     mass = np.bincount(t_.ravel(), weights=np.repeat(vol / 4.0, 4), minlength=n)
     p = v[t_]
     h = max(np.linalg.norm(p[:, i] - p[:, j], axis=1).max() for i in range(4) for j in range(i + 1, 4))
@@ -107,7 +93,7 @@ def heat_geodesics(vertices: ArrayLike, tets: ArrayLike, sources: ArrayLike) -> 
     delta = np.zeros((n, len(src)))
     delta[src, np.arange(len(src))] = 1.0
     u = heat.solve(delta)
-    grad = np.einsum("mkd,mkc->mdc", coef / vol[:, None, None], u[t_])  # (m, 3, s)
+    grad = np.einsum("mkd,mkc->mdc", grads, u[t_])  # (m, 3, s)
     norm = np.linalg.norm(grad, axis=1, keepdims=True)
     field = -grad / np.where(norm > 0, norm, 1.0)
     div = np.zeros((n, len(src)))
@@ -297,7 +283,8 @@ def prepare_lbc(
     if len(free) == 0:
         raise LBCError("the tet mesh has no interior (free) vertices")
 
-    coef, vol = gradient_coefficients(vn, t_)
+    vol, grads = _p1_gradients(vn, t_)
+    coef = grads * vol[:, None, None]
     # affine constraints [C; 1] z = [x; 1]: z = y M + H, M an orthonormal null-space basis
     a = np.vstack([cvn.T, np.ones((1, c))])  # (4, c)
     _, sv, vt = np.linalg.svd(a)
@@ -325,9 +312,7 @@ def prepare_lbc(
         kinv_host = host_solver(_sparse_solver(system))
 
     # starting guess: harmonic coordinates (the published code starts from them too)
-    stiff = stiffness_matrix(coef, vol, t_, n)
-    z_full_b = np.zeros((n, c))
-    z_full_b[bidx] = bval
+    stiff = emb.stiffness_matrix(vol, grads, t_, n)
     rhs = -(stiff[free][:, bidx] @ bval)
     z_init = spla.splu(stiff[free][:, free].tocsc()).solve(rhs)
 
@@ -501,8 +486,6 @@ def lbc(
     **Returns:** `(n, c)` weights (and the report). Non-negative (to `box_atol`), local,
     partition of unity and linear reproduction at the mesh vertices, Lagrange at the cage.
     """
-    from .. import embedding as emb
-
     _check_scheme(scheme)
     config = ADMMConfig() if config is None else config
     if not isinstance(config, ADMMConfig):
@@ -560,43 +543,24 @@ def _compute(points, cage, *, embedding=None, scheme="square", rho=None, alpha=1
     return {"weights": weights, **extra}
 
 
-def _embedding_options():
-    from .. import embedding as emb
-
-    return emb.EMBEDDING_OPTIONS
-
-
-register(
-    Method(
-        name="lbc",
-        summary="Local barycentric coordinates: total-variation minimization on a tet mesh (ADMM)",
-        reference="Zhang, Deng, Wang, Liu, Hormann, Wang, SIGGRAPH Asia 2014; Tao, Deng, Zhang, CAGD 2019",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=True,
-            positive=True,
-            pointwise=False,
-            closed_form=False,
-            faces="tri-quad",
-            exterior=False,
-            smoothness="C0",
-            needs_embedding=True,
-            differentiable=False,
-        ),
-        compute=_compute,
-        progress=True,
-        options={
-            "embedding": _embedding_options()["embedding"],
-            "boundary_tol": _embedding_options()["boundary_tol"],
-            "scheme": choice("square", SCHEMES),
-            "rho": real(None, 0.0, open_low=True),
-            "alpha": real(1.7, 0.0, 2.0, open_low=True, open_high=True),
-            "gap_rtol": real(1e-3, 0.0, open_low=True),
-            "box_atol": real(1e-4, 0.0, open_low=True),
-            "max_iter": positive_int(10000),
-            "check_every": positive_int(10),
-            "linear_solver": choice("auto", LINEAR_SOLVERS),
-            "solve_dtype": Option("float32", str, choices=("float32", "float64"), nullable=True),
-        },
-    )
+emb.register_embedding_method(
+    "lbc",
+    summary="Local barycentric coordinates: total-variation minimization on a tet mesh (ADMM)",
+    reference="Zhang, Deng, Wang, Liu, Hormann, Wang, SIGGRAPH Asia 2014; Tao, Deng, Zhang, CAGD 2019",
+    compute=_compute,
+    options={
+        "embedding": emb.EMBEDDING_OPTIONS["embedding"],
+        "boundary_tol": emb.EMBEDDING_OPTIONS["boundary_tol"],
+        "scheme": choice("square", SCHEMES),
+        "rho": real(None, 0.0, open_low=True),
+        "alpha": real(1.7, 0.0, 2.0, open_low=True, open_high=True),
+        "gap_rtol": real(1e-3, 0.0, open_low=True),
+        "box_atol": real(1e-4, 0.0, open_low=True),
+        "max_iter": positive_int(10000),
+        "check_every": positive_int(10),
+        "linear_solver": choice("auto", LINEAR_SOLVERS),
+        "solve_dtype": Option("float32", str, choices=("float32", "float64"), nullable=True),
+    },
+    smoothness="C0",
+    progress=True,
 )

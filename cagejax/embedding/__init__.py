@@ -26,6 +26,7 @@ from ._boundary import boundary_conditions as boundary_conditions
 from ._boundary import check_boundary_covered as check_boundary_covered
 from ._boundary import conform_embedding as conform_embedding
 from ._errors import EmbeddingError as EmbeddingError
+from ._fem import assemble as assemble
 from ._fem import boundary_faces as boundary_faces
 from ._fem import cotangent_laplacian as cotangent_laplacian
 from ._fem import mass_matrix as mass_matrix
@@ -39,7 +40,9 @@ from ._meshio import load_tet_mesh as load_tet_mesh
 from ._meshio import save_tet_mesh as save_tet_mesh
 from ._prepare import EMBEDDING_OPTIONS as EMBEDDING_OPTIONS
 from ._prepare import HANDLES as HANDLES
+from ._prepare import mesh_compute as mesh_compute
 from ._prepare import prepare_embedding as prepare_embedding
+from ._prepare import register_embedding_method as register_embedding_method
 from ._solve import DirichletSolver as DirichletSolver
 from ._solve import harmonic_solve as harmonic_solve
 from ._solve import lu_solve_columns as lu_solve_columns

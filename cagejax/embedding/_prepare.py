@@ -1,11 +1,15 @@
-"""The tet mesh and Dirichlet data an energy-based coordinate type is solved with, and its options."""
+"""What the energy-based coordinate types (harmonic, bbw, lbc) share: the tet mesh and Dirichlet
+data they are solved with, their options, their registry `compute` and their registration."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import jax.numpy as jnp
 import numpy as np
 
 from .._cage import Cage
-from .._registry import Option, choice, real
+from .._registry import Method, MethodProperties, Option, choice, real, register
 from ._boundary import DEFAULT_BOUNDARY_TOL, boundary_conditions, check_boundary_covered, conform_embedding
 from ._errors import EmbeddingError
 from ._locate import locate
@@ -85,3 +89,49 @@ EMBEDDING_OPTIONS = {
 }
 #: Extra point handles of bbw: an `(h, 3)` array.
 HANDLES = Option(None, object, _points_array, "(h, 3) array of finite points")
+
+
+def mesh_compute(solve: Callable) -> Callable:
+    """The registry `compute` of a method `solve(points, cage, *, embedding, return_embedding=True,
+    **options) -> (weights, (tet_vertices, tets, mesh_weights))`: a given `embedding` is first
+    conformed to the cage within `boundary_tol` (`conform_embedding`); the mesh and its vertex
+    weights are returned with the weights (a binding saves them)."""
+
+    def compute(points, cage, *, embedding=None, boundary_tol=None, **options):
+        if embedding is not None:
+            embedding = conform_embedding(cage, embedding, boundary_tol=boundary_tol)
+        W, (V, T, Wm) = solve(points, cage, embedding=embedding, return_embedding=True, **options)
+        return {"weights": W, "tet_vertices": jnp.asarray(V), "tets": jnp.asarray(T, dtype=jnp.int32),
+                "mesh_weights": Wm}  # fmt: skip
+
+    return compute
+
+
+def register_embedding_method(
+    name: str,
+    *,
+    summary: str,
+    reference: str,
+    compute: Callable,
+    options,
+    linear_precision: bool = True,
+    smoothness: str = "C0 (piecewise linear on the tet mesh)",
+    **fields,
+) -> Method:
+    """Register a coordinate type solved on a tet mesh of the cage interior: Lagrange, non-negative,
+    global (not pointwise), for tri-quad cages, interior only, not differentiable through `bind`.
+    `fields` are further `Method` fields (`progress`, `pose`)."""
+    properties = MethodProperties(
+        lagrange=True,
+        linear_precision=linear_precision,
+        positive=True,
+        pointwise=False,
+        closed_form=False,
+        faces="tri-quad",
+        exterior=False,
+        smoothness=smoothness,
+        needs_embedding=True,
+        differentiable=False,
+    )
+    return register(Method(name=name, summary=summary, reference=reference, properties=properties,
+                           compute=compute, options=options, **fields))  # fmt: skip
