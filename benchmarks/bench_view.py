@@ -147,7 +147,7 @@ def main() -> None:
     import jax.numpy as jnp
 
     import cagejax as cj
-    from cagejax._view._viewer import _pose_fn
+    from cagejax._view._panel import _pose_fn
 
     vertices, faces, cage = _model(args.smoke, args.points)
     diag = cage.diagonal()

@@ -9,8 +9,8 @@ import pytest
 
 import cagejax as cj
 from cagejax import shapes
-from cagejax.cli._core import demo_deformed_cage
 from cagejax.cli import main
+from cagejax.cli._core import demo_deformed_cage
 
 
 @pytest.fixture(scope="module")

@@ -212,7 +212,7 @@ def test_float32_binding_poses_in_float32(editor, spot):
 
 
 def test_panel_option_text_parses_like_the_command_line():
-    from cagejax._view._viewer import _parse_option_text
+    from cagejax._view._panel import _parse_option_text
 
     assert _parse_option_text("eps=1e-9, batch_size=None; exterior=true", "green") == {
         "eps": 1e-9,

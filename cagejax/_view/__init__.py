@@ -3,6 +3,6 @@ returns a `Viewer` handle (the deformed cage and model as arrays, edits, saving,
 
 from ._edit import CageEdits as CageEdits
 from ._edit import ViewerError as ViewerError
-from ._viewer import COLOR_MODES as COLOR_MODES
+from ._scene import COLOR_MODES as COLOR_MODES
 from ._viewer import Viewer as Viewer
 from ._viewer import view as view

@@ -10,8 +10,8 @@ def _cmd_animate(args) -> int:
     import numpy as np
 
     from .._animate import AnimationError, animate, check_animation_output, save_animation
-    from ._core import _bind, _load_deformed, _load_rest, parse_method_options
     from .._errors import OptionError
+    from ._core import _bind, _load_deformed, _load_rest, parse_method_options
 
     if args.frames < 1:
         raise OptionError(f"--frames must be a positive integer, got {args.frames}")

@@ -11,9 +11,9 @@ def _cmd_augment(args) -> int:
     import jax
 
     from .. import OptionError, bind, load_cage, load_mesh
-    from ._core import parse_method_options
     from .._io import check_output_path
     from ..augment import KINDS, write_augmented
+    from ._core import parse_method_options
 
     if args.n < 1:
         raise OptionError(f"-n must be a positive integer, got {args.n}")
