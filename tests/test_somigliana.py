@@ -250,16 +250,19 @@ def test_bind_deform_batched_float32_and_errors(l_prism):
     x = random_inside_l(rng, N_POINTS, margin=0.2)
     b = cj.bind(x, l_prism, method="somigliana", dtype="float32")
     c, t = l_prism.n_vertices, l_prism.triangles.shape[0]
-    assert b.extra["T"].shape == (N_POINTS, c, 3, 3) and b.extra["KN"].shape == (N_POINTS, t, 3)
-    assert b.extra["T"].dtype == jnp.float32
+    assert b.extra["T_rows"].shape == (N_POINTS, 3, c, 3) and b.extra["KN_sum"].shape == (N_POINTS, 3)
+    assert b.extra["T_rows"].dtype == jnp.float32
     np.testing.assert_allclose(b.weights.sum(1), 1.0, atol=1e-5)  # weights: the GC phi = tr(T) / 3
-    np.testing.assert_allclose(b.weights, np.trace(b.extra["T"], axis1=2, axis2=3) / 3, atol=1e-5)
+    np.testing.assert_allclose(b.weights, np.einsum("naia->ni", b.extra["T_rows"]) / 3, atol=1e-5)
     v = np.asarray(l_prism.vertices, np.float32)
     batch = np.stack([v, 2 * v + 1])
     out = b.deform(batch)
     assert out.shape == (2, N_POINTS, 3) and out.dtype == jnp.float32
     np.testing.assert_allclose(out[0], x, atol=1e-5 * l_prism.diagonal())
     np.testing.assert_allclose(out[1], 2 * x + 1, atol=1e-5 * l_prism.diagonal())
+    local = cj.bind(x, l_prism, method="somigliana", variant="local", dtype="float32")
+    assert local.extra["KN_rows"].shape == (N_POINTS, 3, t) and local.extra["KN_rows"].dtype == jnp.float32
+    np.testing.assert_allclose(local.deform(batch[1]), 2 * x + 1, atol=1e-5 * l_prism.diagonal())
     for nu in (0.5, -0.1, 0.7):
         with pytest.raises(ValueError, match="nu"):
             cj.bind(x, l_prism, method="somigliana", nu=nu)
@@ -364,23 +367,52 @@ def test_every_face_edge_vertex_on_and_off_the_cage(name):
     assert set(kind[on]) == {"face", "edge", "vertex"}
 
 
-def test_binding_stores_k_times_normal(l_prism, l_coords):
-    """A binding stores ``K_f n_f`` (a third of ``K``): its pose equals the full-``K`` pose to
-    rounding, in every variant; float32 storage of a float64 bind poses to 1e-6 diag."""
+def _with_options(binding, **options):
+    opts = {**binding.options_dict, **options}
+    return cj.Binding(binding.method, tuple(sorted(opts.items())), binding.cage, binding.points,
+                      binding.weights, binding.extra)  # fmt: skip
+
+
+def test_binding_layout_and_pose(l_prism, l_coords, tmp_path):
+    """A binding stores ``T`` by rows and ``K_f n_f`` by rows, or only their sum for the global
+    variant without bulging: its pose equals the full-blocks pose to rounding in every variant;
+    float32 storage of a float64 bind poses to 1e-6 diag; bindings saved with vertex blocks
+    (before the row layout) still load and pose alike."""
     x, t_vertex, k_face = l_coords
     v, t = np.asarray(l_prism.vertices), l_prism.triangles
-    b = cj.bind(x, l_prism, method="somigliana", nu=NU)
     n = np.asarray(unit_normals(jnp.asarray(v), jnp.asarray(t)))
-    np.testing.assert_allclose(b.extra["T"], t_vertex, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(b.extra["KN"], np.einsum("ntab,tb->nta", k_face, n), rtol=0, atol=1e-14)
-    b32 = cj.bind(x, l_prism, method="somigliana", nu=NU, dtype="float32")
+    kn = np.einsum("ntab,tb->nta", k_face, n)
+    glob = cj.bind(x, l_prism, method="somigliana", nu=NU)
+    assert set(glob.extra) == {"T_rows", "KN_sum"}
+    np.testing.assert_allclose(glob.extra["T_rows"], np.moveaxis(t_vertex, 1, 2), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(glob.extra["KN_sum"], kn.sum(1), rtol=0, atol=1e-14)
+    compute = cj.methods()["somigliana"].compute
+    expected = {"weights": (len(x), len(v)), "T_rows": (len(x), 3, len(v), 3), "KN_rows": (len(x), 3, len(t))}
+    for opts in ({"variant": "local"}, {"bulging": 1.0}):  # per-face tractions: K_f n_f by rows
+        out = jax.eval_shape(lambda p, o=opts: compute(p, l_prism, nu=NU, **o), x)
+        assert {k: a.shape for k, a in out.items()} == expected
+    extra = {"T_rows": glob.extra["T_rows"], "KN_rows": jnp.asarray(kn.swapaxes(1, 2))}
+    local = cj.Binding(glob.method, glob.options, glob.cage, glob.points, glob.weights, extra)
+    glob32 = cj.bind(x, l_prism, method="somigliana", nu=NU, dtype="float32")
+    assert glob32.extra["T_rows"].dtype == jnp.float32
+    old = cj.Binding(local.method, local.options, local.cage, local.points, local.weights,
+                     {"T": jnp.asarray(t_vertex), "KN": jnp.asarray(kn)})  # fmt: skip
+    old.save(tmp_path / "old.npz")
+    old = cj.load_binding(tmp_path / "old.npz")
     rng = np.random.default_rng(8)
     deformed = v + 0.15 * rng.normal(size=v.shape)
     for variant, blend, bulging in VARIANTS:
         kw = {"nu": NU, "variant": variant, "blend": blend, "bulging": bulging}
         ref = somigliana_deform(t_vertex, k_face, v, deformed, t, **kw)
-        out = somigliana_deform(b.extra["T"], b.extra["KN"], v, deformed, t, **kw)
-        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12 * l_prism.diagonal())
-        out32 = somigliana_deform(b32.extra["T"], b32.extra["KN"], v, deformed, t, **kw)
-        assert out32.dtype == jnp.float64  # float32 GEMMs, float64 cage quantities and result
-        np.testing.assert_allclose(out32, ref, rtol=0, atol=1e-6 * l_prism.diagonal())
+        opts = {"variant": variant, "blend": blend, "bulging": bulging}
+        per_face = variant == "local" or bulging
+        for b in (local, old) if per_face else (glob, local, old):
+            out = _with_options(b, **opts).deform(deformed)
+            np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12 * l_prism.diagonal())
+        if not per_face:
+            out32 = glob32.deform(deformed)
+            assert out32.dtype == jnp.float64  # float32 GEMMs, float64 cage quantities and result
+            np.testing.assert_allclose(out32, ref, rtol=0, atol=1e-6 * l_prism.diagonal())
+        else:
+            with pytest.raises(cj.CagejaxError, match="only sum_f K_f n_f"):
+                _with_options(glob, **opts).deform(deformed)

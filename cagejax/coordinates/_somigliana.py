@@ -203,13 +203,17 @@ def _hessians(y, faces, g):
     return jnp.stack([jnp.stack([jnp.stack(row, axis=-1) for row in hm]) for hm in hess])
 
 
-def _sc_point(x, faces, g, incidence, diag, rel_eps, nu, full_k=True):
+def _sc_point(x, faces, g, incidence, diag, rel_eps, nu, layout="blocks"):
     """``(phi, T, K)`` at one point. On the cage (within ``rel_eps * diag``) the limit from inside:
     the singular terms take their exact on-face / on-edge / on-vertex values (`cage_contact`),
     which leaves the double-layer part of ``T`` off by its jump ``(I - C(x)) Gamma_i(x)`` with a
     free term ``C(x)`` that is a full matrix at edges and corners (FORMULAS.md §7.1). The
     interior limit has ``sum_i T_i = I``, so the jump is ``(I - sum_j T_j) Gamma_i(x)``.
-    Without ``full_k`` the face blocks are returned as ``K_t n_t`` (``(t, 3)``, all posing needs)."""
+
+    `layout="blocks"`: ``T`` as vertex blocks ``(c, 3, 3)`` and ``K`` as face blocks
+    ``(t, 3, 3)``. `layout="rows"` (what a binding stores, `_deform_rows`): ``T`` by rows,
+    ``(3, c, 3)`` with ``[a, i, b] = T_i[a, b]``, and ``K`` as ``K_t n_t`` by component,
+    ``(3, t)`` (all posing needs), with their sum over faces ``(3,)``."""
     e = tuple(vsub(p, x) for p in faces.corners)
     contact = cage_contact(e, faces, diag, rel_eps)
     grads, factors, (phi_t, psi, h) = _face_derivatives(x, faces, g, contact)
@@ -218,11 +222,12 @@ def _sc_point(x, faces, g, incidence, diag, rel_eps, nu, full_k=True):
     c1 = (1.0 - 2.0 * nu) / (2.0 * (1.0 - nu))
     c2 = 1.0 / (2.0 * (1.0 - nu))
     # 3x3 blocks as 9 SoA components (row-major), faces on the minor axis
-    if full_k:
+    if layout == "blocks":
         k_comp = [(psi if i == j else 0.0) - c2 * hess[0][i][j] for i in range(3) for j in range(3)]
-        k_mat = jnp.stack(k_comp, axis=-1).reshape(-1, 3, 3)
+        k_out = jnp.stack(k_comp, axis=-1).reshape(-1, 3, 3)
     else:  # K n = psi n - H(psibar) n / (2 (1 - nu))
-        k_mat = jnp.stack([psi * n[i] - c2 * vdot(hess[0][i], n) for i in range(3)], axis=-1)
+        k_n = jnp.stack([psi * n[i] - c2 * vdot(hess[0][i], n) for i in range(3)])  # (3, t)
+        k_out = (k_n, jnp.sum(k_n, axis=1))
     t_comp = []
     for k in range(3):
         gk = grads[k + 1]
@@ -235,9 +240,12 @@ def _sc_point(x, faces, g, incidence, diag, rel_eps, nu, full_k=True):
     jump = jnp.eye(3, dtype=t_flat.dtype).reshape(9) - jnp.sum(t_flat, axis=1)
     hats = contact_hats(contact, incidence)
     t_flat = t_flat + jnp.where(contact.any, jump[:, None] * hats[None, :], 0.0)
-    t_vertex = t_flat.T.reshape(-1, 3, 3)
+    if layout == "blocks":
+        t_out = t_flat.T.reshape(-1, 3, 3)
+    else:
+        t_out = t_flat.reshape(3, 3, -1).swapaxes(1, 2)
     phi = (t_flat[0] + t_flat[4] + t_flat[8]) / 3.0  # tr(T_i) / 3: the Green coordinates
-    return phi, t_vertex, k_mat
+    return phi, t_out, k_out
 
 
 def somigliana(
@@ -277,7 +285,7 @@ def somigliana(
     return t_vertex, k_face
 
 
-def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size, full_k=True):
+def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size, layout="blocks"):
     nu = check_nu(nu)
     points = jnp.asarray(points)
     cage_vertices = jnp.asarray(cage_vertices)
@@ -294,7 +302,7 @@ def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size, full_
     rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
 
     def kernel(x):
-        return _sc_point(x, faces, g, incidence, diag, rel_eps, nu, full_k)
+        return _sc_point(x, faces, g, incidence, diag, rel_eps, nu, layout)
 
     work = 8 * triangles.shape[0]
     return map_points_whole_batches(kernel, points, batch_size=batch_size, work_per_point=work)
@@ -419,10 +427,11 @@ def somigliana_deform(
       ``V_0 = s^3`` times the rest cage volume (scale invariant). 0 disables it.
 
     `k_face` is either the blocks ``K_f`` `(n, t, 3, 3)` or their products ``K_f n_f`` with the
-    rest normals `(n, t, 3)` (what a binding stores: the tractions are along ``R_f n_f``, so the
-    pose needs nothing else). The pose is two GEMMs of the stored blocks against per-pose
-    weights, in the blocks' dtype (float32 storage gives float32 GEMMs; the registration,
-    rotations and tractions are computed in the cage's dtype).
+    rest normals `(n, t, 3)` (the tractions are along ``R_f n_f``, so the pose needs nothing
+    else). The blocks are rearranged into the layout a binding stores (`_deform_rows`) on every
+    call: to pose many times, bind (`cagejax.bind(..., method="somigliana")`). The GEMMs run in
+    the blocks' dtype (float32 storage gives float32 GEMMs; the registration, rotations and
+    tractions are computed in the cage's dtype).
 
     Jit-able and differentiable in `deformed_vertices` (the rotation's derivative is implicit).
     """
@@ -430,18 +439,75 @@ def somigliana_deform(
     if variant not in ("global", "local"):
         raise ValueError(f"variant must be 'global' or 'local', got {variant!r}")
     t_vertex, k_face = jnp.asarray(t_vertex), jnp.asarray(k_face)
-    deformed = jnp.asarray(deformed_vertices)
-    dtype = floating_dtype(t_vertex, deformed)  # the per-pose cage quantities and the result
-    storage = floating_dtype(t_vertex)  # the GEMMs read the stored blocks as they are
     if k_face.ndim not in (3, 4) or k_face.shape[-1] != 3 or (k_face.ndim == 4 and k_face.shape[-2] != 3):
         raise ValueError(f"k_face must have shape (n, t, 3, 3) or (n, t, 3), got {k_face.shape}")
-    rest = jnp.asarray(rest_vertices).astype(dtype)
-    deformed = deformed.astype(dtype)
+    storage = floating_dtype(t_vertex)
     t_vertex, k_face = t_vertex.astype(storage), k_face.astype(storage)
     triangles = jnp.asarray(triangles, dtype=jnp.int32)
-    blend = float(blend) if variant == "local" else 0.0
+    if k_face.ndim == 4:
+        rest = jnp.asarray(rest_vertices).astype(floating_dtype(t_vertex, deformed_vertices))
+        n0 = unit_normals(rest, triangles)
+        k_face = jnp.einsum("ntab,tb->nta", k_face, n0.astype(storage))
+    return _deform_rows(
+        jnp.moveaxis(t_vertex, 1, 2), k_face.swapaxes(1, 2), None, rest_vertices, deformed_vertices,
+        triangles, nu=nu, blend=float(blend) if variant == "local" else 0.0, bulging=float(bulging),
+    )  # fmt: skip
+
+
+def _per_face_k(variant: str, blend: float, bulging: float) -> bool:
+    """Whether the pose needs the face terms ``K_f n_f`` one by one: with per-face rotations or
+    tractions. Otherwise (the global variant without bulging) the tractions are ``tau R n_f``
+    with one ``tau``, and only ``sum_f K_f n_f`` is used."""
+    return (variant == "local" and float(blend) != 0.0) or float(bulging) != 0.0
+
+
+def _deform_rows(
+    t_rows: Float[Array, "n 3 c 3"],
+    kn_rows: Float[Array, "n 3 t"] | None,
+    kn_sum: Float[Array, "n 3"] | None,
+    rest_vertices: Float[ArrayLike, "c 3"],
+    deformed_vertices: Float[ArrayLike, "c 3"],
+    triangles: Int[Array, "t 3"],
+    *,
+    nu: float,
+    blend: float,
+    bulging: float,
+) -> Float[Array, "n 3"]:
+    """The pose of `somigliana_deform` (``blend = 0``: the global variant) from the layout a
+    binding stores: ``t_rows[p, a, i, b] = T_i[a, b]``, ``kn_rows[p, a, f] = (K_f n_f)_a``, or,
+    without `kn_rows` (global, no bulging), only ``kn_sum = sum_f K_f n_f``.
+
+    The per-point work is one GEMM of the stored rows against per-cage weights, which reads the
+    blocks once (a vmap over deformed cages batches the weights into the GEMM's columns):
+
+    - global: ``y = sum_i T_i (R^T v'_i)`` is ``(3 n, 3 c) @ (3 c,)``; the face term is
+      ``(3 n, t) @ (t,)`` with the tractions' magnitudes, or ``tau sum_f K_f n_f`` for a
+      uniform ``tau`` (force balance holds already: ``sum_f A_f n_f = 0`` on a closed cage);
+      then ``x' = R y``;
+    - local: ``sum_i R_i T_i R_i^T [v'_i, I]`` is ``(n, 9 c) @ (9 c, 12)`` and the face term
+      ``(n, 3 t) @ (3 t, 3)``, then a 3x3 solve per point.
+    """
+    t_rows = jnp.asarray(t_rows)
+    deformed = jnp.asarray(deformed_vertices)
+    dtype = floating_dtype(t_rows, deformed)  # the per-pose cage quantities and the result
+    storage = floating_dtype(t_rows)  # the GEMMs read the stored blocks as they are
+    rest = jnp.asarray(rest_vertices).astype(dtype)
+    deformed = deformed.astype(dtype)
+    n_points, c = t_rows.shape[0], rest.shape[0]
+    lam = nu / (1.0 - 2.0 * nu)
+
+    def gemm(blocks, w):
+        return (blocks @ w.astype(storage)).astype(dtype)
 
     r, s_g, trans = similarity_registration(rest, deformed)
+    local_v = deformed @ r  # rows R^T v'_i
+    if kn_rows is None:
+        if blend != 0.0 or bulging != 0.0:
+            raise ValueError("per-face tractions (local variant, bulging) need kn_rows")
+        y = gemm(t_rows.reshape(3 * n_points, 3 * c), local_v.reshape(-1)).reshape(n_points, 3)
+        tau = 2.0 * s_g * (1.0 + 3.0 * lam)
+        return (y + tau * jnp.asarray(kn_sum).astype(dtype)) @ r.T
+
     n0 = unit_normals(rest, triangles)
     area0 = _areas(rest, triangles)
     t_count = triangles.shape[0]
@@ -458,58 +524,36 @@ def somigliana_deform(
         ratio = _areas(deformed, triangles) / area0
         s_f = blend * 0.5 * safe_sqrt(2.0 * stretch * stretch + 2.0 * ratio) + (1.0 - blend) * s_g
     h_f = s_f
-    if float(bulging) != 0.0:
+    if bulging != 0.0:
         registered = s_g * rest @ r.T + trans[None, :]
-        a, b, c = (rest[triangles[:, k]] for k in range(3))
-        vol0 = jnp.sum(a * jnp.cross(b, c)) / 6.0 * s_g**3
-        h_f = s_f * jnp.exp(float(bulging) ** 2 * _swept_volumes(registered, deformed, triangles) / vol0)
-    lam = nu / (1.0 - 2.0 * nu)
+        a, b, c3 = (rest[triangles[:, k]] for k in range(3))
+        vol0 = jnp.sum(a * jnp.cross(b, c3)) / 6.0 * s_g**3
+        h_f = s_f * jnp.exp(bulging**2 * _swept_volumes(registered, deformed, triangles) / vol0)
     tau = 2.0 * (h_f + lam * (2.0 * s_f + h_f))
     # force balance: least change (in the A_f-weighted norm) with sum_f A_f tau_f R_f n_f = 0
     dirs = jnp.einsum("tab,tb->ta", r_face, n0)
     gram = jnp.einsum("t,ta,tb->ab", area0, dirs, dirs)
     force = jnp.einsum("t,t,ta->a", area0, tau, dirs)
     tau = tau - dirs @ jnp.linalg.solve(gram, force)
-    load = tau[:, None] * n0  # tau_f in the rest frame of each face
 
-    # Per-point work: x'_a = sum_{i,b,d} T_i[b, d] W_i[b, d, a] + sum_f K_f[b, d] W_f[b, d, a] is
-    # one GEMM of the stored blocks, contiguous as (n, 9 c) and (n, 9 t), with per-cage weights W
-    # (a vmap over deformed cages batches W into the GEMM's columns: the blocks are read once).
-    # With K_f n_f stored instead of K_f, the face GEMM is (n, 3 t) @ (3 t, 3): the tractions are
-    # tau_f R_f n_f, so only K_f n_f is ever used. The weights take the storage dtype.
-    n_points = t_vertex.shape[0]
-    t_flat = t_vertex.reshape(n_points, -1)
-    k_flat = k_face.reshape(n_points, -1)
-    kn = k_face.ndim == 3
-
-    def gemm(blocks, w):
-        return (blocks @ w.astype(storage)).astype(dtype)
-
-    if blend == 0.0:
-        # x' = R [sum_i T_i R^T v'_i + sum_f K_f R^T tau_f]
-        local_v = deformed @ r  # rows R^T v'_i
-        w_t = jnp.einsum("cd,ab->cbda", local_v, r).reshape(-1, 3)
-        if kn:
-            w_k = jnp.einsum("t,ab->tba", tau, r).reshape(-1, 3)
-        else:
-            w_k = jnp.einsum("td,ab->tbda", load, r).reshape(-1, 3)
-        return gemm(t_flat, w_t) + gemm(k_flat, w_k)
+    if blend == 0.0:  # x' = R [sum_i T_i R^T v'_i + sum_f K_f n_f tau_f]
+        y = gemm(t_rows.reshape(3 * n_points, 3 * c), local_v.reshape(-1))
+        y = y + gemm(kn_rows.reshape(3 * n_points, t_count), tau)
+        return y.reshape(n_points, 3) @ r.T
 
     skew = _cayley(jnp.einsum("ba,tbc->tac", r, r_face))
-    adjacency = jnp.sum(jax.nn.one_hot(triangles, rest.shape[0], dtype=dtype), axis=1)  # (t, c)
+    adjacency = jnp.sum(jax.nn.one_hot(triangles, c, dtype=dtype), axis=1)  # (t, c)
     weight = adjacency * area0[:, None]
     mean_skew = jnp.einsum("tc,tab->cab", weight, skew) / jnp.sum(weight, axis=0)[:, None, None]
     r_vertex = jnp.einsum("ab,cbd->cad", r, _cayley(mean_skew))
     local_v = jnp.einsum("cba,cb->ca", r_vertex, deformed)  # R_i^T v'_i
-    # columns 0..2: sum_i R_i T_i R_i^T v'_i; columns 3..11: M = sum_i R_i T_i R_i^T (row-major)
-    w_rhs = jnp.einsum("cab,cd->cbda", r_vertex, local_v).reshape(-1, 3)
-    w_mat = jnp.einsum("cab,ced->cbdae", r_vertex, r_vertex).reshape(-1, 9)
-    out = gemm(t_flat, jnp.concatenate([w_rhs, w_mat], axis=1))
-    if kn:
-        w_k = jnp.einsum("tab,t->tba", r_face, tau).reshape(-1, 3)
-    else:
-        w_k = jnp.einsum("tab,td->tbda", r_face, load).reshape(-1, 3)
-    rhs = out[:, :3] + gemm(k_flat, w_k)
+    # weight rows in the order (b, i, d) of t_rows[p, b, i, d] = T_i[b, d]; columns 0..2:
+    # sum_i R_i T_i R_i^T v'_i; columns 3..11: M = sum_i R_i T_i R_i^T (row-major)
+    w_rhs = jnp.einsum("cab,cd->bcda", r_vertex, local_v).reshape(-1, 3)
+    w_mat = jnp.einsum("cab,ced->bcdae", r_vertex, r_vertex).reshape(-1, 9)
+    out = gemm(t_rows.reshape(n_points, -1), jnp.concatenate([w_rhs, w_mat], axis=1))
+    w_k = jnp.einsum("tab,t->bta", r_face, tau).reshape(-1, 3)  # rows (b, f) of kn_rows
+    rhs = out[:, :3] + gemm(kn_rows.reshape(n_points, -1), w_k)
     return _solve3(out[:, 3:].reshape(n_points, 3, 3), rhs)
 
 
@@ -534,21 +578,40 @@ def _solve3(m, b):
 
 
 def _compute(points, cage, *, nu=0.3, variant="global", blend=1.0, bulging=0.0, eps=None, batch_size=None):
+    """The arrays the pose reads, in its layout (`_deform_rows`): ``T`` by rows, and ``K_f n_f``
+    by rows when the tractions vary per face, else only their sum."""
     check_nu(nu)
     if variant not in ("global", "local"):
         raise ValueError(f"variant must be 'global' or 'local', got {variant!r}")
-    phi, t_vertex, k_n = _somigliana_all(
-        points, cage.vertices, cage.all_triangles, nu, eps, batch_size, full_k=False
+    phi, t_rows, (kn_rows, kn_sum) = _somigliana_all(
+        points, cage.vertices, cage.all_triangles, nu, eps, batch_size, layout="rows"
     )
-    return {"weights": phi, "T": t_vertex, "KN": k_n}
+    if _per_face_k(variant, blend, bulging):
+        return {"weights": phi, "T_rows": t_rows, "KN_rows": kn_rows}
+    return {"weights": phi, "T_rows": t_rows, "KN_sum": kn_sum}
 
 
 def _pose(binding, deformed_vertices):
     o = binding.options_dict
-    k = binding.extra["KN"] if "KN" in binding.extra else binding.extra["K"]  # "K": older bindings
-    return somigliana_deform(
-        binding.extra["T"], k, binding.cage.vertices, deformed_vertices,
-        binding.cage.all_triangles, nu=o["nu"], variant=o["variant"], blend=o["blend"], bulging=o["bulging"],
+    extra, cage = binding.extra, binding.cage
+    if "T_rows" not in extra:  # older bindings: vertex blocks "T" (n, c, 3, 3), "KN" or "K" per face
+        k = extra["KN"] if "KN" in extra else extra["K"]
+        return somigliana_deform(
+            extra["T"], k, cage.vertices, deformed_vertices, cage.all_triangles,
+            nu=o["nu"], variant=o["variant"], blend=o["blend"], bulging=o["bulging"],
+        )  # fmt: skip
+    if "KN_rows" not in extra and _per_face_k(o["variant"], o["blend"], o["bulging"]):
+        from .._binding import BindingError
+
+        raise BindingError(
+            "this Somigliana binding stores only sum_f K_f n_f (global variant, no bulging); its options "
+            f"(variant={o['variant']!r}, blend={o['blend']}, bulging={o['bulging']}) need K_f n_f per face: "
+            "bind with them"
+        )
+    return _deform_rows(
+        extra["T_rows"], extra.get("KN_rows"), extra.get("KN_sum"), cage.vertices, deformed_vertices,
+        jnp.asarray(cage.all_triangles, dtype=jnp.int32), nu=o["nu"],
+        blend=float(o["blend"]) if o["variant"] == "local" else 0.0, bulging=float(o["bulging"]),
     )  # fmt: skip
 
 
