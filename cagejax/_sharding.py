@@ -107,24 +107,6 @@ def place_points(points, mesh: Mesh) -> jax.Array:
     return jax.device_put(points, sharding)
 
 
-@functools.lru_cache(maxsize=32)
-def _pad_fn(mesh: Mesh, n_local: int, padded: int):
-    spec = P(POINTS)
-
-    def pad(x):  # repeat each shard's last point, so padded rows hold valid points
-        return jnp.concatenate([x, jnp.repeat(x[-1:], padded - n_local, axis=0)], axis=0)
-
-    return jax.jit(jax.shard_map(pad, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
-
-
-@functools.lru_cache(maxsize=32)
-def _trim_fn(mesh: Mesh, n_local: int):
-    spec = P(POINTS)
-    return jax.jit(
-        jax.shard_map(lambda x: x[:n_local], mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    )
-
-
 def _chunk_fn(compute, mesh: Mesh):
     """Every device binds one chunk (its rows of the input): the costly compilation, which
     depends only on the chunk size, not on the number of points."""
@@ -141,7 +123,8 @@ def _cached_chunk_fn(name: str, option_items: tuple, mesh: Mesh):
 
 @functools.lru_cache(maxsize=32)
 def _slice_fn(mesh: Mesh, chunk: int):
-    """Rows `step * chunk ...` of every device's shard (on the device)."""
+    """Rows `step * chunk ...` of every device's shard (on the device; the start is clamped, so
+    the last chunk is the shard's last `chunk` rows)."""
     spec = P(POINTS)
 
     def take(points, step):
@@ -158,7 +141,8 @@ def _zeros_fn(mesh: Mesh, shapes: tuple):
 
 @functools.lru_cache(maxsize=32)
 def _write_fn(mesh: Mesh, chunk: int):
-    """Write every device's chunk into its shard of the (donated) output buffers, in place."""
+    """Write every device's chunk into its shard of the (donated) output buffers, in place (at
+    the rows `_slice_fn` took: both clamp the start alike)."""
     spec = P(POINTS)
 
     def put(buffers, out, step):
@@ -177,7 +161,9 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
 
     Each device binds its shard in chunks of `chunk_size` points (one compilation of the method
     for all chunks, devices and point counts); with `n / devices` a multiple of `chunk_size` the
-    chunks are those of the single-device `bind`, so the results agree bit for bit.
+    chunks are those of the single-device `bind`, so the results agree bit for bit. A last chunk
+    that does not fill up is the shard's last `chunk_size` points (it overlaps the one before),
+    so the output buffers are the size of the result: nothing is padded, trimmed or copied.
     """
     from ._binding import _hashable
 
@@ -187,7 +173,6 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
     n_local = n // d
     chunk = min(chunk_size, n_local)
     steps = -(-n_local // chunk)
-    padded = steps * chunk
 
     key = _hashable(options)
     if key is not None:
@@ -205,18 +190,15 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
         return {k: storage(v) for k, v in chunk_fn(placed, cage_r).items()}, placed
 
     host = None if isinstance(points, jax.Array) else np.asarray(points)
-    if host is None:  # slice the chunks on the devices, from shards padded to whole chunks
-        local = _pad_fn(mesh, n_local, padded)(placed) if padded != n_local else placed
+    if host is None:  # slice the chunks on the devices
         slice_fn = _slice_fn(mesh, chunk)
     step_sharding = point_sharding(mesh, 2)
 
     def step_points(step):
         if host is None:
-            return slice_fn(local, np.int32(step))
-        start, stop = step * chunk, min((step + 1) * chunk, n_local)
-        rows = np.arange(chunk)
-        rows = np.where(rows < stop - start, start + rows, start)  # pad with the chunk's first point
-        index = (np.arange(d)[:, None] * n_local + rows[None, :]).reshape(-1)
+            return slice_fn(placed, np.int32(step))
+        start = min(step * chunk, n_local - chunk)  # as `_slice_fn` and `_write_fn` clamp it
+        index = (np.arange(d)[:, None] * n_local + start + np.arange(chunk)[None, :]).reshape(-1)
         return jax.device_put(host[index], step_sharding)  # host to device only
 
     write_fn = _write_fn(mesh, chunk)
@@ -226,7 +208,7 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
         out = chunk_fn(step_points(step), cage_r)
         if buffers is None:  # the output buffers, split like the points, allocated on the devices
             shapes = tuple(
-                sorted((k, (d * padded, *v.shape[1:]), str(storage(v).dtype)) for k, v in out.items())
+                sorted((k, (d * n_local, *v.shape[1:]), str(storage(v).dtype)) for k, v in out.items())
             )
             buffers = _zeros_fn(mesh, shapes)()
         buffers = write_fn(buffers, out, np.int32(step))
@@ -235,9 +217,6 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
             bar.update(min(chunk, n_local - step * chunk) * d)
     if bar is not None:
         bar.close()
-    if padded != n_local:
-        trim = _trim_fn(mesh, n_local)
-        buffers = {k: trim(b) for k, b in buffers.items()}
     return buffers, placed
 
 

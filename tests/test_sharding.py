@@ -179,6 +179,20 @@ def test_one_device_mesh_is_the_plain_binding(cube):
     np.testing.assert_array_equal(np.asarray(plain.deform(deformed)), np.asarray(mesh.deform(deformed)))
 
 
+def test_last_chunk_overlaps_the_one_before(cube):
+    """A last chunk that does not fill up is the last `chunk_size` points, for host points and
+    for points on the devices: the buffers have exactly n rows and equal a one-chunk bind."""
+    from cagejax._sharding import bind_pointwise, default_mesh
+
+    pts = np.random.default_rng(3).uniform(-0.9, 0.9, (40, 3))
+    whole = cj.bind(pts, cube, "mvc", chunk_size=64)
+    method = cj.methods()["mvc"]
+    for p in (pts, jax.numpy.asarray(pts)):  # chunks at rows 0, 16 and 24
+        out, _ = bind_pointwise(method, p, cube, method.check_options({}), 16, False, default_mesh())
+        assert out["weights"].shape == (40, cube.n_vertices)
+        np.testing.assert_allclose(np.asarray(out["weights"]), np.asarray(whole.weights), rtol=0, atol=1e-15)
+
+
 def test_float32_storage_on_devices(cube):
     pts = np.random.default_rng(2).uniform(-0.9, 0.9, (32, 3))
     b64 = cj.bind(pts, cube, "mvc", chunk_size=16)
