@@ -241,6 +241,22 @@ def test_scan_partial_one_sided(scan_case):
     assert seen_err < 2e-2 and seen_err < 0.5 * rest_err, (seen_err, rest_err)
 
 
+def test_scan_point_to_surface(scan_case):
+    """A deformed triangle mesh with its vertices shuffled (faces renumbered): `point_to_surface`
+    matches posed points to the nearest target triangles (libigl's AABB tree)."""
+    cage, binding, truth, posed, _, rng = scan_case
+    faces = np.asarray(shapes.icosphere(3).triangles)
+    order = rng.permutation(len(posed))
+    new_index = np.empty_like(order)
+    new_index[order] = np.arange(len(order))
+    schedule = fit.ScanSchedule(rigidity=(1.0, 0.01, 0.0), samples=(None,) * 3, plane=(0.0,) * 3, iterations=6)
+    res = fit.fit_cage(binding, posed[order], loss="point_to_surface", target_faces=new_index[faces], solver=schedule)
+    cage_err, model_err = _errors(res, truth, posed, cage)
+    rest_err = np.linalg.norm(truth - np.asarray(cage.vertices), axis=1).mean() / cage.diagonal()
+    assert model_err < 1e-2 and cage_err < 0.8 * rest_err, (cage_err, model_err, rest_err)
+    assert np.all(np.isfinite(res.loss_history)) and np.isfinite(res.cage_vertices).all()
+
+
 def test_align_to_scan_recovers_a_similarity():
     rng = np.random.default_rng(5)
     u = np.asarray(shapes.icosphere(2).vertices)
@@ -272,9 +288,11 @@ def test_fixed_match_data_term_gradients(setup):
     binding = cj.bind(points[:60], cage)
     rng = np.random.default_rng(6)
     target = jnp.asarray(rng.uniform(-0.8, 0.8, (40, 3)))
-    normals = rng.normal(size=(60, 3))
+    normals = rng.normal(size=(100, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     matches = Matches(jnp.asarray(rng.integers(0, 40, 60)), jnp.asarray(rng.integers(0, 60, 40)),
-                      jnp.asarray(normals / np.linalg.norm(normals, axis=1, keepdims=True)), jnp.asarray(10.0))
+                      jnp.asarray(normals[:60]), jnp.asarray(10.0), model_normals=jnp.asarray(normals[60:]),
+                      scales=jnp.asarray([0.3, 0.05]))
     f = jax.jit(lambda x: data_term("chamfer", binding.deform(x), target, None, 2.0, robust="geman_mcclure",
                                     robust_scale=0.1, matches=matches))
     check_grads(f, (0.5 * (np.asarray(cage.vertices) + truth),), order=1, modes=("rev",), eps=1e-6, atol=1e-6,

@@ -164,7 +164,9 @@ class Matches(eqx.Module):
     model_to_target: Array
     target_to_model: Array
     normals: Array | None = None  # (n, 3) normal of the target at each model point's match
-    plane: Array | None = None  # weight of the point-to-plane term
+    plane: Array | None = None  # weight of the point-to-plane terms
+    model_normals: Array | None = None  # (m, 3) normal of the posed model at each target point's match
+    scales: Array | None = None  # (2,) robust scales of the model-to-target and target-to-model residuals
 
 
 def data_term(kind: str, posed, target, corners, scale, *, robust: str = "none", robust_scale=0.0, trim=0.0,
@@ -180,18 +182,37 @@ def data_term(kind: str, posed, target, corners, scale, *, robust: str = "none",
     p, t = posed / scale, target / scale
     if kind == "correspondence":
         return robust_mean(jnp.sum((p - t) ** 2, axis=1), robust, robust_scale, trim)
-    tm = _nearest_index(t, p) if matches is None else matches.target_to_model
-    back = robust_mean(jnp.sum((t - p[tm]) ** 2, axis=1), robust, robust_scale, trim)
+    s_fwd = s_back = robust_scale
+    if matches is not None and matches.scales is not None:
+        s_fwd, s_back = matches.scales[0], matches.scales[1]
+    back = residuals_to_model(t, p, matches)
+    back = robust_mean(back, robust, s_back, trim)
     if one_sided:
         return back
+    return robust_mean(residuals_to_target(kind, p, t, corners, scale, matches), robust, s_fwd, trim) + back
+
+
+def _with_plane(diff, normals, plane):
+    """`|d|^2 + plane (d . n)^2`: point to point plus a point-to-plane term (Chen & Medioni 1992)."""
+    r2 = jnp.sum(diff**2, axis=1)
+    return r2 if normals is None else r2 + plane * jnp.sum(diff * normals, axis=1) ** 2
+
+
+def residuals_to_model(t, p, matches: Matches | None) -> Array:
+    """Squared residuals of the target points `t` to their nearest posed points `p` (both relative
+    to the diagonal), with the point-to-plane term of `matches` (posed-model normals) if any."""
+    if matches is None:
+        return jnp.sum((t - p[_nearest_index(t, p)]) ** 2, axis=1)
+    return _with_plane(t - p[matches.target_to_model], matches.model_normals, matches.plane)
+
+
+def residuals_to_target(kind, p, t, corners, scale, matches: Matches | None) -> Array:
+    """Squared residuals of the posed points `p` to the target: nearest target point (`chamfer`,
+    with the point-to-plane term of `matches` if any) or nearest target triangle."""
     if kind == "chamfer":
-        mt = _nearest_index(p, t) if matches is None else matches.model_to_target
-        diff = p - t[mt]
-        fwd = jnp.sum(diff**2, axis=1)
-        if matches is not None and matches.normals is not None:
-            fwd = fwd + matches.plane * jnp.sum(diff * matches.normals, axis=1) ** 2
-    else:
-        c = corners / scale
-        mt = _nearest_triangle(p, c) if matches is None else matches.model_to_target
-        fwd = matched_triangle_sq(p, c[mt])
-    return robust_mean(fwd, robust, robust_scale, trim) + back
+        if matches is None:
+            return jnp.sum((p - t[_nearest_index(p, t)]) ** 2, axis=1)
+        return _with_plane(p - t[matches.model_to_target], matches.normals, matches.plane)
+    c = corners / scale
+    mt = _nearest_triangle(p, c) if matches is None else matches.model_to_target
+    return matched_triangle_sq(p, c[mt])

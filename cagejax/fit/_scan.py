@@ -193,21 +193,28 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
 
 
 def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_from_params, normals, plane):
-    """Nearest neighbours both ways at the current cage, and the robust scale from their residuals."""
+    """Nearest neighbours both ways at the current cage, the normals of the point-to-plane terms,
+    and the robust scale of each direction from its own residuals."""
+    dtype = data.rest.dtype
     x = cage_from_params(u, data)
     posed = np.asarray(_deform(data.binding, x), dtype=np.float64)
     d_back, tm = PointIndex(posed).query(target)
-    residuals = [d_back]
+    use_plane = normals is not None and plane > 0
+    if use_plane:
+        model_normals = cloud_normals(posed)[tm]
+        d_back = d_back + plane * np.sum((target - posed[tm]) * model_normals, axis=1) ** 2
+    r_back = np.sqrt(d_back) / scale
+    sigmas = [max(floor, schedule.robust_factor * float(np.median(r_back)))] * 2
     mt = np.zeros(len(posed), dtype=np.int32)
     if not one_sided:
         d_fwd, mt = to_target.query(posed)
-        residuals.append(d_fwd)
-    r = np.sqrt(np.concatenate(residuals)) / scale
-    sigma = max(floor, schedule.robust_factor * float(np.median(r)))
-    dtype = data.rest.dtype
-    matches = Matches(jnp.asarray(mt), jnp.asarray(tm))
-    if normals is not None:
-        matches = Matches(matches.model_to_target, matches.target_to_model, jnp.asarray(normals[mt], dtype=dtype),
-                          jnp.asarray(plane, dtype=dtype))
-    return eqx.tree_at(lambda d: (d.matches, d.robust_scale), data, (matches, jnp.asarray(sigma, dtype=dtype)),
+        if use_plane:
+            d_fwd = d_fwd + plane * np.sum((posed - target[mt]) * normals[mt], axis=1) ** 2
+        sigmas[0] = max(floor, schedule.robust_factor * float(np.median(np.sqrt(d_fwd) / scale)))
+    matches = Matches(jnp.asarray(mt), jnp.asarray(tm), scales=jnp.asarray(sigmas, dtype=dtype))
+    if use_plane:
+        matches = eqx.tree_at(lambda m: (m.normals, m.plane, m.model_normals), matches,
+                              (jnp.asarray(normals[mt], dtype=dtype), jnp.asarray(plane, dtype=dtype),
+                               jnp.asarray(model_normals, dtype=dtype)), is_leaf=lambda v: v is None)
+    return eqx.tree_at(lambda d: (d.matches, d.robust_scale), data, (matches, jnp.asarray(sigmas[0], dtype=dtype)),
                        is_leaf=lambda v: v is None)
