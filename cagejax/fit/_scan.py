@@ -16,7 +16,7 @@ cage, under large deformations.
 The stiff prior first recovers the large, smooth part of the deformation, where nearest
 neighbours are still far from their true partners and a free descent falls into a wrong local
 minimum; the weaker priors then let the cage fit details; the last, free stage removes the bias
-of the prior. Robust penalties rescale with the residuals at each matching: `robust_scale` is
+of the prior. Point-to-plane terms (both ways) let the matches slide along the surface. Robust penalties rescale with the residuals at each matching: `robust_scale` is
 `max(floor, factor * median residual)`.
 """
 
@@ -48,12 +48,18 @@ class ScanSchedule(eqx.Module):
     - `rigidity`: the ARAP weight of each stage (added to `fit_cage`'s `rigidity`). Default
       `(1, 0.1, 0.01, 1e-3, 0)`: from nearly rigid one-rings to free vertices.
     - `samples`: model points per stage (`None`: all), coarse to fine.
-    - `plane`: weight of a point-to-plane term added to each model-to-target residual of
-      `chamfer` per stage (normals of the target cloud by local PCA, Hoppe et al. 1992): it lets
-      ICP converge along the surface; the last stage should be 0 (the Chamfer distance itself).
+    - `plane`: weight per stage of a point-to-plane term (Chen & Medioni 1992) added to each
+      squared residual of two-sided `chamfer`, `|d|^2 + plane (d . n)^2`: for the model-to-target
+      matches `n` is the normal of the target cloud, for the target-to-model matches that of the
+      posed model (both by local PCA, Hoppe et al. 1992). It lets ICP converge along the surface
+      and makes the loss nearly blind to where on the surface the cloud's samples lie. Default
+      `(1000, 1000, 1000, 100, 1000)`: on Spot with a 5,000-point cloud (`bench_fitting.py`) a
+      last stage without it (the Chamfer distance itself) left the largest cage-vertex error at
+      0.029 of the diagonal, with it 0.016 (posed model 0.0072 and 0.0074).
     - `iterations`: nearest-neighbour matchings per stage; `inner_steps`: L-BFGS steps between
       matchings.
-    - `robust_factor`: robust scale over the median residual (default 10: a smaller scale also
+    - `robust_factor`: robust scale over the median residual, per direction of the matches
+      (default 10: a smaller scale also
       discounts the parts of the model that are still far from their targets early on, and the
       fit stalls; measured on Spot with 5% outliers, 3 gave a model error 4x larger);
       `seed`: of the subsets.
@@ -64,7 +70,7 @@ class ScanSchedule(eqx.Module):
     align_trim: float = eqx.field(static=True, default=0.1)
     rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 0.0))
     samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None))
-    plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 0.0))
+    plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 1000.0))
     iterations: int = eqx.field(static=True, default=10)
     inner_steps: int = eqx.field(static=True, default=10)
     robust_factor: float = eqx.field(static=True, default=10.0)
