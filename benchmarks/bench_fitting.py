@@ -158,7 +158,9 @@ def clouds(posed: np.ndarray, diag: float, n: int, rng):
 
 
 def main() -> None:
-    args = parser(__doc__.splitlines()[0]).parse_args()
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--models", default="spot,blob", help="comma-separated cases to run (spot, blob)")
+    args = p.parse_args()
     setup(args)
     import cagejax as cj
     from cagejax import fit
@@ -171,6 +173,8 @@ def main() -> None:
                                       inner_steps=3)
     rows, nn_rows = [], []
     for name, v, _faces, cage, seed in models(args.smoke):
+        if name not in args.models.split(","):
+            continue
         diag = cage.diagonal()
         cj.bind(v[:10].astype(dtype), cage)  # compile MVC
         bind_s = best_time(lambda v=v, cage=cage: cj.bind(v.astype(dtype), cage).weights, repeat=2, warmup=0)

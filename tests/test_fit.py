@@ -241,6 +241,7 @@ def test_scan_partial_one_sided(scan_case):
     assert seen_err < 2e-2 and seen_err < 0.5 * rest_err, (seen_err, rest_err)
 
 
+@pytest.mark.slow
 def test_scan_point_to_surface(scan_case):
     """A deformed triangle mesh with its vertices shuffled (faces renumbered): `point_to_surface`
     matches posed points to the nearest target triangles (libigl's AABB tree)."""
