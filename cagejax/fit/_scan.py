@@ -16,7 +16,7 @@ cage, under large deformations.
 The stiff prior first recovers the large, smooth part of the deformation, where nearest
 neighbours are still far from their true partners and a free descent falls into a wrong local
 minimum; the weaker priors then let the cage fit details; the last, free stage removes the bias
-of the prior. Robust penalties rescale with the residuals at each matching: `robust_scale` is
+of the prior. Point-to-plane terms (both ways) let the matches slide along the surface. Robust penalties rescale with the residuals at each matching: `robust_scale` is
 `max(floor, factor * median residual)`.
 """
 
@@ -48,12 +48,18 @@ class ScanSchedule(eqx.Module):
     - `rigidity`: the ARAP weight of each stage (added to `fit_cage`'s `rigidity`). Default
       `(1, 0.1, 0.01, 1e-3, 0)`: from nearly rigid one-rings to free vertices.
     - `samples`: model points per stage (`None`: all), coarse to fine.
-    - `plane`: weight of a point-to-plane term added to each model-to-target residual of
-      `chamfer` per stage (normals of the target cloud by local PCA, Hoppe et al. 1992): it lets
-      ICP converge along the surface; the last stage should be 0 (the Chamfer distance itself).
+    - `plane`: weight per stage of a point-to-plane term (Chen & Medioni 1992) added to each
+      squared residual of two-sided `chamfer`, `|d|^2 + plane (d . n)^2`: for the model-to-target
+      matches `n` is the normal of the target cloud, for the target-to-model matches that of the
+      posed model (both by local PCA, Hoppe et al. 1992). It lets ICP converge along the surface
+      and makes the loss nearly blind to where on the surface the cloud's samples lie. Default
+      `(1000, 1000, 1000, 100, 1000)`: on Spot with a 5,000-point cloud (`bench_fitting.py`) a
+      last stage without it (the Chamfer distance itself) left the largest cage-vertex error at
+      0.029 of the diagonal, with it 0.016 (posed model 0.0072 and 0.0074).
     - `iterations`: nearest-neighbour matchings per stage; `inner_steps`: L-BFGS steps between
       matchings.
-    - `robust_factor`: robust scale over the median residual (default 10: a smaller scale also
+    - `robust_factor`: robust scale over the median residual, per direction of the matches
+      (default 10: a smaller scale also
       discounts the parts of the model that are still far from their targets early on, and the
       fit stalls; measured on Spot with 5% outliers, 3 gave a model error 4x larger);
       `seed`: of the subsets.
@@ -64,7 +70,7 @@ class ScanSchedule(eqx.Module):
     align_trim: float = eqx.field(static=True, default=0.1)
     rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 0.0))
     samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None))
-    plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 0.0))
+    plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 1000.0))
     iterations: int = eqx.field(static=True, default=10)
     inner_steps: int = eqx.field(static=True, default=10)
     robust_factor: float = eqx.field(static=True, default=10.0)
@@ -193,21 +199,28 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
 
 
 def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_from_params, normals, plane):
-    """Nearest neighbours both ways at the current cage, and the robust scale from their residuals."""
+    """Nearest neighbours both ways at the current cage, the normals of the point-to-plane terms,
+    and the robust scale of each direction from its own residuals."""
+    dtype = data.rest.dtype
     x = cage_from_params(u, data)
     posed = np.asarray(_deform(data.binding, x), dtype=np.float64)
     d_back, tm = PointIndex(posed).query(target)
-    residuals = [d_back]
+    use_plane = normals is not None and plane > 0
+    if use_plane:
+        model_normals = cloud_normals(posed)[tm]
+        d_back = d_back + plane * np.sum((target - posed[tm]) * model_normals, axis=1) ** 2
+    r_back = np.sqrt(d_back) / scale
+    sigmas = [max(floor, schedule.robust_factor * float(np.median(r_back)))] * 2
     mt = np.zeros(len(posed), dtype=np.int32)
     if not one_sided:
         d_fwd, mt = to_target.query(posed)
-        residuals.append(d_fwd)
-    r = np.sqrt(np.concatenate(residuals)) / scale
-    sigma = max(floor, schedule.robust_factor * float(np.median(r)))
-    dtype = data.rest.dtype
-    matches = Matches(jnp.asarray(mt), jnp.asarray(tm))
-    if normals is not None:
-        matches = Matches(matches.model_to_target, matches.target_to_model, jnp.asarray(normals[mt], dtype=dtype),
-                          jnp.asarray(plane, dtype=dtype))
-    return eqx.tree_at(lambda d: (d.matches, d.robust_scale), data, (matches, jnp.asarray(sigma, dtype=dtype)),
+        if use_plane:
+            d_fwd = d_fwd + plane * np.sum((posed - target[mt]) * normals[mt], axis=1) ** 2
+        sigmas[0] = max(floor, schedule.robust_factor * float(np.median(np.sqrt(d_fwd) / scale)))
+    matches = Matches(jnp.asarray(mt), jnp.asarray(tm), scales=jnp.asarray(sigmas, dtype=dtype))
+    if use_plane:
+        matches = eqx.tree_at(lambda m: (m.normals, m.plane, m.model_normals), matches,
+                              (jnp.asarray(normals[mt], dtype=dtype), jnp.asarray(plane, dtype=dtype),
+                               jnp.asarray(model_normals, dtype=dtype)), is_leaf=lambda v: v is None)
+    return eqx.tree_at(lambda d: (d.matches, d.robust_scale), data, (matches, jnp.asarray(sigmas[0], dtype=dtype)),
                        is_leaf=lambda v: v is None)
