@@ -250,3 +250,74 @@ def test_disjoint_leaves_touching_nowhere():
     mc = mcj.MultiCage(v, [ta, tb])
     p = np.array([[0.0, 0.0, 0.0], [3.0, 0.2, -0.1]])
     np.testing.assert_allclose(mcj.bind(p, mc, "mvc").deform(2.0 * v), 2.0 * p, atol=1e-12)
+
+
+def test_point_queries_match_libigl(split_l):
+    import igl
+
+    from cagejax.multicage._geometry import point_queries
+
+    rng = np.random.default_rng(4)
+    p = rng.uniform(-0.5, 2.5, size=(300, 3))
+    v = split_l.vertices
+    groups = [split_l.leaf_triangles(0), split_l.leaf_triangles(1), split_l.shared_faces[0]]
+    wind = np.asarray(point_queries(p, v, groups, "winding"))
+    dist = np.asarray(point_queries(p, v, groups, "distance"))
+    for k, tris in enumerate(groups):
+        if k < 2:  # closed leaves: the generalized winding number
+            np.testing.assert_allclose(wind[:, k], igl.winding_number(v, tris, p), atol=1e-10)
+        sq, _, _ = igl.point_mesh_squared_distance(p, v, tris)
+        np.testing.assert_allclose(dist[:, k], np.sqrt(sq), atol=1e-10 * split_l.diagonal)
+
+
+def test_box_grid_sparse_leaves_affine_and_local():
+    mc = mcj.box_grid((2, 2, 1))
+    assert mc.n_leaves == 4 and mc.n_vertices == 18
+    rng = np.random.default_rng(8)
+    p = rng.uniform(0.02, 0.98, size=(200, 3)) * [2.0, 2.0, 1.0]
+    mb = mcj.bind(p, mc, "mvc", blend_width=0.05)
+    # each leaf holds the weights of its own points against its own vertices only
+    ids = [np.asarray(i) for i in mb.leaf_point_ids]
+    assert sorted(np.concatenate(ids).tolist()) == list(range(len(p)))
+    for k, b in enumerate(mb.leaf_bindings):
+        assert b.weights.shape == (len(ids[k]), len(mc.leaf_vertex_ids[k]))
+        lo = np.array(np.unravel_index(k, (2, 2, 1)), float)
+        assert np.all((p[ids[k]] >= lo) & (p[ids[k]] <= lo + 1.0))
+    assert mb.blend_binding.weights.shape == (len(mb.blend_point_ids), len(mc.enclosing_vertex_ids))
+    a = np.eye(3) + 0.3 * rng.normal(size=(3, 3))
+    t = rng.normal(size=3)
+    np.testing.assert_allclose(mb.deform(mc.vertices @ a.T + t), p @ a.T + t, atol=1e-10 * mc.diagonal)
+    # a vertex of leaf 3 alone moves leaf 3's points, and no point of another leaf outside the blend
+    corner = int(np.flatnonzero(np.all(mc.vertices == [2.0, 2.0, 1.0], axis=1))[0])
+    assert all(corner not in mc.leaf_vertex_ids[k] for k in range(3))
+    moved = mc.vertices.copy()
+    moved[corner] += [0.3, 0.2, -0.4]
+    diff = np.abs(np.asarray(mb.deform(moved)) - np.asarray(mb.deform(mc.vertices))).max(axis=1)
+    blended = np.isin(np.arange(len(p)), np.asarray(mb.blend_point_ids))
+    others = np.concatenate(ids[:3])
+    assert np.all(diff[others[~blended[others]]] == 0.0)
+    assert diff[ids[3]].max() > 1e-2
+
+
+def test_load_file_written_by_format_v1():
+    """A multibinding file written by the first release of the format (MVC + Green leaves of the
+    split L-prism, 22 points, 7 in the blend zone) poses as the code that wrote it did."""
+    from pathlib import Path
+
+    old = mcj.load(Path(__file__).parent / "data" / "multibinding_v1_lprism.npz")
+    assert old.methods == ("mvc", "green") and old.n_points == 22
+    assert np.asarray(old.blend_point_ids).tolist() == [4, 16, 17, 18, 19, 20, 21]
+    v = old.rest_vertices
+    posed = np.asarray(old.deform(v + 0.1 * jnp.sin(2.0 * v)))
+    ref = [[0.6799388918175521, 0.6105315766444914, 0.09553397990776387],  # leaf 0
+           [1.584886104551331, 0.3979379751145325, 0.44472887428354013],  # leaf 1
+           [1.0268452023296202, 0.2885820126555153, 0.19222185798473052]]  # blended  # fmt: skip
+    np.testing.assert_allclose(posed[[0, 14, 20]], ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(old.deform(v), _points_of(old), atol=1e-12)  # the rest pose
+
+
+def _points_of(mb):
+    p = np.zeros((mb.n_points, 3))
+    for ids, b in zip(mb.leaf_point_ids, mb.leaf_bindings, strict=True):
+        p[np.asarray(ids)] = np.asarray(b.points)
+    return p

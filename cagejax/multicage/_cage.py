@@ -14,7 +14,6 @@ from .._binding import bind as bind_cage
 from .._cage import Cage, CageError
 from .._errors import CagejaxError
 from .._registry import get_method
-from ._geometry import point_queries
 
 
 class MultiCageError(CagejaxError):
@@ -63,9 +62,17 @@ def finite_rows(x, what: str, error: type[CagejaxError]) -> np.ndarray:
 
 
 def _winding(vertices, triangles, points) -> np.ndarray:
+    """Generalized winding numbers on the host (libigl): the validation is host geometry
+    anyway, and a small device call per leaf pair would compile for each pair's sizes."""
+    import igl
+
     if len(points) == 0:
         return np.zeros(0)
-    return np.asarray(point_queries(points, vertices, [triangles], "winding"))[:, 0]
+    return np.asarray(
+        igl.winding_number(
+            np.asarray(vertices, float), np.asarray(triangles, np.int64), np.asarray(points, float)
+        )
+    )
 
 
 def _segments_cross_triangles(p0, p1, tri, tol):

@@ -76,12 +76,12 @@ def point_queries(
 ) -> Float[Array, "n g"]:
     """Winding numbers (`query="winding"`) or distances (`"distance"`) of `points` with respect
     to each triangle group (indices into `vertices`), `(n, len(groups))`, computed on the device.
-    The points are padded to a power of two (at least 256) so that few sizes compile."""
+    Points and triangle groups are padded to powers of two so that few sizes compile."""
     points = jnp.asarray(points)
     n = points.shape[0]
     dtype = points.dtype if jnp.issubdtype(points.dtype, jnp.floating) else jnp.result_type(float)
     tris = [np.asarray(g, np.int64).reshape(-1, 3) for g in groups]
-    width = max(1, *(len(t) for t in tris))
+    width = 1 << int(np.ceil(np.log2(max(16, *(len(t) for t in tris)))))  # few shapes compile
     ids = np.zeros((len(tris), width, 3), np.int64)
     mask = np.zeros((len(tris), width), bool)
     for k, t in enumerate(tris):
