@@ -121,6 +121,8 @@ def test_leaf_interior_equals_single_cage(split_l, points_l, bound_mixed):
     blended[np.asarray(mb.blend_point_ids)] = True
     for k, method in enumerate(("mvc", "green")):
         ids = np.asarray(mb.leaf_point_ids[k])
+        # the leaf's binding holds its own points against its own vertices, nothing more
+        assert mb.leaf_bindings[k].weights.shape == (len(ids), len(split_l.leaf_vertex_ids[k]))
         far = ids[~blended[ids]]
         assert far.size > 10
         single = cj.bind(p[far], split_l.leaf_cages[k], method).deform(deformed[split_l.leaf_vertex_ids[k]])
@@ -270,6 +272,7 @@ def test_point_queries_match_libigl(split_l):
         np.testing.assert_allclose(dist[:, k], np.sqrt(sq), atol=1e-10 * split_l.diagonal)
 
 
+@pytest.mark.slow
 def test_box_grid_sparse_leaves_affine_and_local():
     mc = mcj.box_grid((2, 2, 1))
     assert mc.n_leaves == 4 and mc.n_vertices == 18

@@ -22,6 +22,15 @@ no face there, which is why it is the blend partner.)
 `MultiCage.parent(cage)` adds a coarser control cage above the leaves: the leaf vertices are bound
 to it, so that moving the coarse cage moves the leaves and the model, and offsets of leaf vertices
 refine the result locally.
+
+Cost: each leaf's binding holds the weights of its own points against its own vertices, and the
+enclosing cage's binding those of the blend zone; `MultiBinding.deform` poses each leaf, blends,
+and puts every point in place with one gather, so a pose costs `sum_k n_k c_k + n_blend c_enc`
+multiply-adds (points `n_k` and vertices `c_k` of leaf `k`), not every point against every leaf.
+`bind` computes winding numbers (the leaf of each point) and distances to the shared faces (the
+blend weights) on the device; the leaf labels come to the host once, since they size each leaf's
+binding (JAX shapes are static). Validating a `MultiCage` is host geometry (libigl).
+`box_grid` builds a multicage of unit boxes (tests, benchmarks).
 """
 
 from ._binding import MultiBinding, bind, blend_profile, load

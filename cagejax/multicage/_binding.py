@@ -1,10 +1,4 @@
-"""Binding points to a `MultiCage` (`bind`), posing them (`MultiBinding.deform`), and files.
-
-Posing gathers each leaf's shared vertices, poses the leaf's own points with the leaf's binding
-(weights of those points only), blends the points near shared faces with the enclosing cage,
-and puts every point in place with one gather: the cost is that of the (point, leaf) pairs
-bound plus the blend zone, never every point against every leaf.
-"""
+"""Binding points to a `MultiCage` (`bind`), posing them (`MultiBinding.deform`), and files."""
 
 from __future__ import annotations
 
