@@ -193,6 +193,11 @@ EPS = Option(None, float, _positive, "> 0 (relative snapping tolerance; none: th
 BATCH_SIZE = Option(None, int, _positive, ">= 1 (points per vmapped batch; none: automatic)")
 
 
+def pointwise_options(**options: Option) -> dict[str, Option]:
+    """The options of a pointwise coordinate type: its own, then the shared `eps` and `batch_size`."""
+    return {**options, "eps": EPS, "batch_size": BATCH_SIZE}
+
+
 def positive_int(default: int, low: int = 1) -> Option:
     """An integer option `>= low`."""
     return Option(default, int, lambda v: v >= low, f">= {low}")
@@ -220,7 +225,7 @@ def choice(default: str, choices) -> Option:
     return Option(default, str, choices=tuple(choices))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MethodProperties:
     """What a coordinate type guarantees (cf. Table 2 of Ströter et al. 2024).
 
@@ -239,17 +244,28 @@ class MethodProperties:
     - `differentiable`: `jax.grad` flows through binding.
     """
 
-    lagrange: bool
-    linear_precision: bool
-    positive: bool
-    pointwise: bool
-    closed_form: bool
+    lagrange: bool = False
+    linear_precision: bool = False
+    positive: bool = False
+    pointwise: bool = False
+    closed_form: bool = False
     faces: str
-    exterior: bool
+    exterior: bool = False
     smoothness: str
     normal_control: bool = False
     needs_embedding: bool = False
     differentiable: bool = True
+
+    @classmethod
+    def of(cls, flags: str, faces: str, smoothness: str, **fields) -> MethodProperties:
+        """Properties from a short spec: the names of the flags that hold (space-separated; the
+        others are false, except `differentiable`), the face types and the smoothness."""
+        names = flags.split()
+        known = {f for f, t in cls.__annotations__.items() if t == "bool"}
+        unknown = sorted(set(names) - known)
+        if unknown:
+            raise OptionError(f"unknown property flag(s) {unknown}; known: {', '.join(sorted(known))}")
+        return cls(faces=faces, smoothness=smoothness, **dict.fromkeys(names, True), **fields)
 
 
 @dataclass(frozen=True)
@@ -284,6 +300,26 @@ class Method:
     def __post_init__(self):
         wrapped = {k: option_from_default(v) for k, v in self.options.items()}
         object.__setattr__(self, "options", MappingProxyType(wrapped))
+
+    @classmethod
+    def of(cls, function: Callable[..., Any], name: str, summary: str, reference: str,
+           properties: MethodProperties, *, outputs: tuple[str, ...] = ("weights",),
+           faces: Callable[[Any], tuple] | None = None, **fields) -> Method:  # fmt: skip
+        """A method whose `compute` is the array function ``function(points, vertices, *faces,
+        **options)``, its outputs stored under the names ``outputs``.
+
+        ``faces(cage)`` gives the face arguments; by default those of `properties.faces`:
+        `(cage.all_triangles,)` for `"triangles"`, `(cage.triangles, cage.quads)` for `"tri-quad"`.
+        """
+        faces = faces or _CAGE_FACES[properties.faces]
+
+        def compute(points, cage, **options):
+            out = function(points, cage.vertices, *faces(cage), **options)
+            return dict(zip(outputs, out if isinstance(out, tuple) else (out,), strict=True))
+
+        compute.__doc__ = f"`{function.__name__}` on a `Cage`: {', '.join(outputs)}."
+        return cls(name=name, summary=summary, reference=reference, properties=properties, compute=compute,
+                   **fields)  # fmt: skip
 
     @property
     def defaults(self) -> dict[str, Any]:
@@ -335,6 +371,12 @@ class Method:
             },
             **asdict(self.properties),
         }
+
+
+_CAGE_FACES = {
+    "triangles": lambda cage: (cage.all_triangles,),
+    "tri-quad": lambda cage: (cage.triangles, cage.quads),
+}
 
 
 def _plain(value):

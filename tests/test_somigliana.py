@@ -10,7 +10,8 @@ import cagejax as cj
 from cagejax import shapes
 from cagejax._numerics import safe_sqrt, vcross
 from cagejax.coordinates import somigliana, somigliana_deform
-from cagejax.coordinates._green import face_set, lipman_stretch, unit_normals
+from cagejax.coordinates._green import lipman_stretch, unit_normals
+from cagejax.coordinates._kernels import triangle_set as face_set
 from cagejax.coordinates._somigliana import (
     _areas,
     _face_frames,

@@ -21,62 +21,22 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._chunk import default_batch_size, map_points
-from .._numerics import (
-    angle_from_sin_cos,
-    bbox_diagonal,
-    default_rel_eps,
-    floating_dtype,
-    safe_div,
-    safe_sqrt,
-    soa,
-    vcross,
-    vdot,
-    vsub,
+from .._numerics import safe_div, safe_sqrt, vcross, vdot, vsub
+from .._registry import Method, MethodProperties, Option, pointwise_options, register
+from ._kernels import (
+    TriangleSet,
+    closest_on_segment,
+    on_cage_mask,
+    pointwise,
+    signed_solid_angle_fraction,
+    triangle_distance_sq,
+    triangle_set,
 )
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, Option, register
 
 _FOUR_PI = 4.0 * np.pi
 
 
-class FaceSet:
-    """Point-independent data of a set of triangles (SoA layout, each field a tuple of arrays).
-
-    Works for any array shape of the triangle axis (e.g. ``(t,)`` or ``(q, 72)``).
-    """
-
-    def __init__(self, p0, p1, p2):
-        self.corners = (p0, p1, p2)
-        normal = vcross(vsub(p1, p0), vsub(p2, p0))
-        area2 = safe_sqrt(vdot(normal, normal))
-        self.area2 = jnp.where(area2 > 0, area2, 1.0)
-        self.normal2 = normal  # length 2A
-        self.normal = tuple(c / self.area2 for c in normal)
-        # edge v runs from t_{v+1} to t_{v+2}; d_v = t_{v+1} - t_{v+2}
-        self.edge = tuple(vsub(self.corners[(v + 1) % 3], self.corners[(v + 2) % 3]) for v in range(3))
-        length = [safe_sqrt(vdot(d, d)) for d in self.edge]
-        self.edge_len = tuple(jnp.where(ll > 0, ll, 1.0) for ll in length)
-        # n x d_v: in-plane outward edge normal times the edge length
-        self.n_cross_edge = tuple(vcross(self.normal, d) for d in self.edge)
-
-
-def face_set(vertices: Float[Array, "c 3"], triangles: Int[Array, "t 3"]) -> FaceSet:
-    corners = vertices[triangles]
-    return FaceSet(*(soa(corners[:, k]) for k in range(3)))
-
-
-def signed_solid_angle_fraction(e, d):
-    """``Omega / (4 pi)`` by Van Oosterom–Strackee; on the plane (``det = 0``) the sign of the
-    denominator decides (``1/2`` inside the triangle, ``0`` outside). Returns ``(sigma, det)``."""
-    e0, e1, e2 = e
-    det = vdot(e0, vcross(e1, e2))
-    denom = d[0] * d[1] * d[2] + vdot(e0, e1) * d[2] + vdot(e0, e2) * d[1] + vdot(e1, e2) * d[0]
-    half = angle_from_sin_cos(jnp.abs(det), denom)
-    sign = jnp.where(det >= 0, 1.0, -1.0).astype(half.dtype)
-    return sign * half / (2.0 * np.pi), det
-
-
-def edge_log_terms(e, d, faces: FaceSet, on_edge=None):
+def edge_log_terms(e, d, faces: TriangleSet, on_edge=None):
     """Per edge ``v``: ``Lambda_v = log((R_v + l_v) / (R_v - l_v))`` (0 where the point is on the
     closed edge segment, where its factors vanish), ``J_v = e_{v+2} x e_{v+1}`` and ``|J_v|^2``.
 
@@ -110,7 +70,7 @@ def edge_q(a, b, da, db, on_edge=None):
     return q if on_edge is None else jnp.where(on_edge, 0.0, q)
 
 
-def green_face_terms(e, faces: FaceSet, sigma_override=None, contact=None):
+def green_face_terms(e, faces: TriangleSet, sigma_override=None, contact=None):
     """Urago closed form for each triangle: ``(sigma, phi_v (3), psi, h, lam, J, |J|^2, d)``.
 
     ``e`` are the corner offsets ``t_v - x`` (SoA). ``sigma_override`` replaces the solid angle
@@ -152,20 +112,18 @@ class Contact(NamedTuple):
         return jnp.any(self.face)
 
 
-def cage_contact(e, faces: FaceSet, diag, rel_eps) -> Contact:
+def cage_contact(e, faces: TriangleSet, diag, rel_eps) -> Contact:
     """Faces, edges and corners within ``rel_eps * diag`` of the point (``e = t_v - x``, SoA)."""
     tol_sq = (rel_eps * diag) ** 2
     vertex = tuple(vdot(ev, ev) <= tol_sq for ev in e)
     edge = []
     for v in range(3):
-        a = e[(v + 1) % 3]
         dvec = tuple(-c for c in faces.edge[v])  # t_{v+2} - t_{v+1}
-        s = jnp.clip(-vdot(a, dvec) / faces.edge_len[v] ** 2, 0.0, 1.0)
-        w = tuple(a[j] + s * dvec[j] for j in range(3))
+        w, _ = closest_on_segment(e[(v + 1) % 3], dvec, faces.edge_len[v] ** 2)
         edge.append(vdot(w, w) <= tol_sq)
     edge = tuple(edge)
     h = vdot(faces.normal, e[0])
-    on_face, bary = _on_cage_mask(e, faces, h, diag, rel_eps)
+    on_face, bary = on_cage_mask(e, faces, h, diag, rel_eps)
     on_face = on_face | edge[0] | edge[1] | edge[2]
     return Contact(on_face, edge, vertex, tuple(bary))
 
@@ -183,54 +141,33 @@ def contact_hats(contact: Contact, incidence) -> Array:
     return safe_div(bary, jnp.sum(w))
 
 
-def _on_cage_mask(e, faces: FaceSet, h, diag, rel_eps):
-    """Triangles whose closed face contains ``x`` (within ``rel_eps`` of the cage diagonal)."""
-    area_sq = faces.area2 * faces.area2
-    bary = [vdot(vcross(e[(k + 1) % 3], e[(k + 2) % 3]), faces.normal2) / area_sq for k in range(3)]
-    tol = rel_eps
-    inside = (bary[0] >= -tol) & (bary[1] >= -tol) & (bary[2] >= -tol)
-    return inside & (jnp.abs(h) <= rel_eps * diag), bary
-
-
-def boundary_sigma(e, faces: FaceSet, diag, rel_eps, on=None):
+def boundary_sigma(e, faces: TriangleSet, diag, rel_eps, on=None):
     """Solid angle fractions with the interior limit on the cage.
 
     Faces containing ``x`` contribute ``sigma_t * Gamma_i(x)`` to ``phi`` (all with the same hat
     values) and nothing to ``psi`` (``h = 0``), so only their sum matters: it is set to the
     deficit ``1 - sum_{other faces} sigma`` (the limit from inside), shared equally.
-    ``on`` (default `_on_cage_mask`) marks the faces containing ``x``. Returns ``(sigma, on)``.
+    ``on`` (default `on_cage_mask`) marks the faces containing ``x``. Returns ``(sigma, on)``.
     """
     d = [safe_sqrt(vdot(ev, ev)) for ev in e]
     sigma, _ = signed_solid_angle_fraction(e, d)
     if on is None:
         h = vdot(faces.normal, e[0])
-        on, _ = _on_cage_mask(e, faces, h, diag, rel_eps)
+        on, _ = on_cage_mask(e, faces, h, diag, rel_eps)
     others = jnp.sum(jnp.where(on, 0.0, sigma))
     count = jnp.sum(on.astype(sigma.dtype))
     share = safe_div(1.0 - others, count)
     return jnp.where(on, share, sigma), on
 
 
-def _triangle_distance_sq(e, faces: FaceSet, h, bary):
-    """Squared distance from ``x`` to each (closed) triangle."""
-    inside = (bary[0] >= 0) & (bary[1] >= 0) & (bary[2] >= 0)
-    seg = []
-    for v in range(3):
-        a = e[(v + 1) % 3]  # from x to the edge start
-        dvec = tuple(-c for c in faces.edge[v])  # t_{v+2} - t_{v+1}
-        ll = faces.edge_len[v] ** 2
-        s = jnp.clip(-vdot(a, dvec) / ll, 0.0, 1.0)
-        w = tuple(a[j] + s * dvec[j] for j in range(3))
-        seg.append(vdot(w, w))
-    return jnp.where(inside, h * h, jnp.minimum(jnp.minimum(seg[0], seg[1]), seg[2]))
-
-
-def _green_point(x, faces: FaceSet, incidence, triangles, n_vertices, diag, rel_eps, exterior):
+def _green_point(x, data, tol):
+    faces, exterior = data
+    diag, rel_eps = faces.diag, tol.rel
     e = tuple(vsub(p, x) for p in faces.corners)
     contact = cage_contact(e, faces, diag, rel_eps)
     sigma, _ = boundary_sigma(e, faces, diag, rel_eps, on=contact.face)
     _, phi_t, psi, h, _, _, _ = green_face_terms(e, faces, sigma_override=sigma, contact=contact)
-    phi = jnp.concatenate(phi_t) @ incidence
+    phi = jnp.concatenate(phi_t) @ faces.incidence
     if not exterior:
         return phi, psi
     # exterior extension (Lipman et al. 2008): outside, sum phi = 0 and the raw coordinates
@@ -238,7 +175,7 @@ def _green_point(x, faces: FaceSet, incidence, triangles, n_vertices, diag, rel_
     # x = sum alpha_abc v_abc + alpha_4 n_k restores x and is continuous across face k
     bary = contact.bary
     alpha4 = -h
-    dist_sq = _triangle_distance_sq(e, faces, h, bary)
+    dist_sq = triangle_distance_sq(e, faces, h, bary)
     # exit face: the nearest face seen from its outer side (= the face whose prism holds x with
     # the smallest height, when one does); ties (x nearest to an edge) go to the larger height
     key = jnp.where(alpha4 > 0, dist_sq - 1e-9 * alpha4 * diag, jnp.inf)
@@ -246,11 +183,16 @@ def _green_point(x, faces: FaceSet, incidence, triangles, n_vertices, diag, rel_
     k = jnp.argmin(key)
     outside = jnp.sum(phi) < 0.5
     alpha = jnp.stack([b[k] for b in bary])
-    add_phi = alpha @ jax.nn.one_hot(triangles[k], n_vertices, dtype=phi.dtype)
+    add_phi = alpha @ jax.nn.one_hot(faces.triangles[k], phi.shape[0], dtype=phi.dtype)
     add_psi = alpha4[k] * jax.nn.one_hot(k, psi.shape[0], dtype=psi.dtype)
     phi = jnp.where(outside, phi + add_phi, phi)
     psi = jnp.where(outside, psi + add_psi, psi)
     return phi, psi
+
+
+def _prepare(vertices, triangles, tol, *, exterior: bool):
+    faces = triangle_set(vertices, jnp.asarray(triangles, dtype=jnp.int32))
+    return (faces, exterior), 4 * faces.triangles.shape[0]
 
 
 def green(
@@ -287,42 +229,8 @@ def green(
 
     **Returns:** `(phi, psi)`: vertex coordinates `(n, c)` and face coordinates `(n, t)`.
     """
-    points = jnp.asarray(points)
-    cage_vertices = jnp.asarray(cage_vertices)
-    dtype = floating_dtype(points, cage_vertices)
-    points = points.astype(dtype)
-    vertices = cage_vertices.astype(dtype)
-    triangles = jnp.asarray(triangles, dtype=jnp.int32)
-    faces = face_set(vertices, triangles)
-    c = vertices.shape[0]
-    incidence = jax.nn.one_hot(triangles.T.reshape(-1), c, dtype=dtype)
-    diag = bbox_diagonal(vertices)
-    rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
-
-    def kernel(x):
-        return _green_point(x, faces, incidence, triangles, c, diag, rel_eps, bool(exterior))
-
-    work = 4 * triangles.shape[0]
-    return map_points_whole_batches(kernel, points, batch_size=batch_size, work_per_point=work)
-
-
-def map_points_whole_batches(kernel, points, *, batch_size, work_per_point):
-    """`map_points` on ``points`` padded (with copies of the first point) to whole batches.
-
-    ``jax.lax.map`` evaluates a remainder that does not fill a batch with a second, separately
-    compiled copy of the kernel and concatenates the two results (a copy of the output); a
-    padded input has no remainder, so the kernel compiles once and its output is not copied.
-    """
-    n = points.shape[0]
-    size = batch_size
-    if batch_size is None:  # a default batch that divides n needs no padding (and no copy)
-        size = default_batch_size(work_per_point)
-        size = next((b for b in range(size, size // 2, -1) if n % b == 0), size)
-    pad = (-n) % size if size >= 1 and n > size else 0
-    if pad:
-        points = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))])
-    out = map_points(kernel, points, batch_size=size, work_per_point=work_per_point)
-    return jax.tree_util.tree_map(lambda a: a[:n], out) if pad else out
+    return pointwise(_green_point, _prepare, points, cage_vertices, triangles, eps=eps, batch_size=batch_size,
+                     whole_batches=True, exterior=bool(exterior))  # fmt: skip
 
 
 def lipman_stretch(rest: Float[Array, "c 3"], deformed: Float[Array, "c 3"], triangles) -> Float[Array, " t"]:
@@ -368,13 +276,6 @@ def green_deform(
     return phi.astype(dtype) @ deformed + psi.astype(dtype) @ scaled
 
 
-def _compute(points, cage, *, exterior=False, eps=None, batch_size=None):
-    phi, psi = green(
-        points, cage.vertices, cage.all_triangles, exterior=exterior, eps=eps, batch_size=batch_size
-    )
-    return {"weights": phi, "psi": psi}
-
-
 def _pose(binding, deformed_vertices):
     return green_deform(
         binding.weights,
@@ -385,24 +286,9 @@ def _pose(binding, deformed_vertices):
     )
 
 
-register(
-    Method(
-        name="green",
-        summary="Green coordinates: vertex and face-normal terms, quasi-conformal, exact for similarities",
-        reference="Lipman, Levin, Cohen-Or 2008; closed form of Urago 2000 / Ben-Chen, Weber, Gotsman 2009",
-        properties=MethodProperties(
-            lagrange=False,
-            linear_precision=True,
-            positive=False,
-            pointwise=True,
-            closed_form=True,
-            faces="triangles",
-            exterior=True,
-            smoothness="C-inf",
-            normal_control=True,
-        ),
-        compute=_compute,
-        pose=_pose,
-        options={"exterior": Option(False, bool), "eps": EPS, "batch_size": BATCH_SIZE},
-    )
-)
+register(Method.of(
+    green, "green", "Green coordinates: vertex and face-normal terms, quasi-conformal, exact for similarities",
+    "Lipman, Levin, Cohen-Or 2008; closed form of Urago 2000 / Ben-Chen, Weber, Gotsman 2009",
+    MethodProperties.of("linear_precision pointwise closed_form exterior normal_control", "triangles", "C-inf"),
+    outputs=("weights", "psi"), pose=_pose, options=pointwise_options(exterior=Option(False, bool)),
+))  # fmt: skip

@@ -22,21 +22,12 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float
 
 from .._errors import CagejaxError, OptionError, OutsideCageError
-from .._numerics import (
-    bbox_diagonal,
-    default_rel_eps,
-    floating_dtype,
-    safe_div,
-    safe_sqrt,
-    soa,
-    vcross,
-    vdot,
-    vsub,
-)
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, Option, choice, real, register
+from .._numerics import bbox_diagonal, safe_div, safe_sqrt, vcross, vdot, vsub
+from .._registry import Method, MethodProperties, Option, choice, pointwise_options, real, register
+from ._kernels import FaceGroup, inverse_bilinear, promote, snap_to_vertex, tolerances
 from ._newton import CONVERGED, NewtonConfig, map_batches, newton_batch
 
 # Directions of a regular tetrahedron (sum 0): a well-posed dummy problem for the points whose
@@ -46,29 +37,6 @@ _TETRA = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0,
 
 def dummy_directions(c: int, dtype) -> Array:
     return jnp.asarray(np.resize(_TETRA, (c, 3)), dtype=dtype)
-
-
-class FaceGroup:
-    """Faces of one arity ``k`` in structure-of-arrays layout (fields are tuples of ``(f,)``)."""
-
-    def __init__(self, vertices: Float[Array, "c 3"], faces: Int[Array, "f k"]):
-        self.faces = faces
-        self.k = faces.shape[1]
-        corners = vertices[faces]  # (f, k, 3)
-        self.corners = [soa(corners[:, j]) for j in range(self.k)]
-        area_vec = [0.0, 0.0, 0.0]
-        for j in range(self.k):
-            cr = vcross(self.corners[j], self.corners[(j + 1) % self.k])
-            area_vec = [area_vec[a] + 0.5 * cr[a] for a in range(3)]
-        area = safe_sqrt(vdot(area_vec, area_vec))
-        self.area = jnp.where(area > 0, area, 1.0)  # degenerate faces are rejected upstream
-        self.normal = tuple(a / self.area for a in area_vec)
-        self.edge_len = []
-        for j in range(self.k):
-            d = vsub(self.corners[(j + 1) % self.k], self.corners[j])
-            length = safe_sqrt(vdot(d, d))
-            self.edge_len.append(jnp.where(length > 0, length, 1.0))
-        self.incidence = sum(jax.nn.one_hot(faces[:, j], vertices.shape[0], dtype=vertices.dtype) for j in range(self.k))
 
 
 def _rho_and_face(x, g: FaceGroup, eps_len, out_len):
@@ -103,7 +71,7 @@ def _rho_and_face(x, g: FaceGroup, eps_len, out_len):
     if k == 3:
         coords = [jnp.maximum(s[(j + 1) % 3], 0.0) for j in range(3)]
     elif k == 4:
-        coords = _inverse_bilinear(x, g, e, n)
+        coords = inverse_bilinear(g.corners, tuple(-c for c in e[0]), n)  # x - q0
     else:
         coords = _fan_barycentric(g, e, n, s, out_len)
     total = sum(coords)
@@ -113,28 +81,6 @@ def _rho_and_face(x, g: FaceGroup, eps_len, out_len):
 
 def _cross_n(a, b, n):
     return vdot(vcross(a, b), n)
-
-
-def _inverse_bilinear(x, g: FaceGroup, e, n):
-    """Bilinear coordinates ``((1-u)(1-v), u(1-v), uv, (1-u)v)`` of ``x`` in a planar quad."""
-    q0, q1, q2, q3 = g.corners
-    ee = vsub(q1, q0)
-    ff = vsub(q3, q0)
-    gg = tuple(q0[a] - q1[a] + q2[a] - q3[a] for a in range(3))
-    hh = tuple(-c for c in e[0])  # x - q0
-    k2 = _cross_n(gg, ff, n)
-    k1 = _cross_n(ee, ff, n) + _cross_n(hh, gg, n)
-    k0 = _cross_n(hh, ee, n)
-    disc = safe_sqrt(jnp.maximum(k1 * k1 - 4.0 * k0 * k2, 0.0))
-    q = -0.5 * (k1 + jnp.where(k1 >= 0, disc, -disc))
-    v1 = safe_div(k0, q)  # the root that stays finite for parallelograms (k2 = 0)
-    v2 = safe_div(q, k2)
-    use2 = (k2 != 0) & (jnp.abs(v2 - 0.5) < jnp.abs(v1 - 0.5))
-    v = jnp.clip(jnp.where(use2, v2, v1), 0.0, 1.0)
-    base = tuple(ee[a] + v * gg[a] for a in range(3))
-    rest = tuple(hh[a] - v * ff[a] for a in range(3))
-    u = jnp.clip(safe_div(vdot(rest, base), vdot(base, base)), 0.0, 1.0)
-    return [(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v]
 
 
 def _fan_barycentric(g: FaceGroup, e, n, s, eps_len):
@@ -215,10 +161,7 @@ def _snap(x, vertices, diag, eps, groups_data):
         hit = jnp.any(on_face)
         weights = jnp.where(hit, w, weights)
         snapped = snapped | hit
-    dist_sq = jnp.sum((vertices - x[None, :]) ** 2, axis=1)
-    nearest = jnp.argmin(dist_sq)
-    at_vertex = dist_sq[nearest] <= (eps * diag) ** 2
-    weights = jnp.where(at_vertex, jax.nn.one_hot(nearest, c, dtype=dtype), weights)
+    weights, at_vertex = snap_to_vertex(x, weights, vertices, eps * diag)
     return weights, snapped | at_vertex
 
 
@@ -239,7 +182,7 @@ def _mec_setup(x, vertices, groups, diag, eps, outside_tol, prior):
     # units of diag^2 / 12 ("scale_invariant"); clamped on the faces (those points are snapped)
     unit = 1.0 if prior == "eq19" else diag * diag / 12.0
     floor = (0.1 * eps * diag) ** 2 / unit
-    log_m = sum(-jnp.log(jnp.maximum(rho / unit, floor)) @ g.incidence for g, rho, _, _ in data)
+    log_m = sum(-jnp.log(jnp.maximum(rho / unit, floor)) @ g.face_incidence for g, rho, _, _ in data)
     log_m = log_m - jax.lax.stop_gradient(jnp.max(log_m))
     vt = (vertices - x[None, :]) / diag
     vt = jnp.where(snapped, dummy_directions(c, dtype), vt)
@@ -321,13 +264,10 @@ def mec(
     """
     if prior not in PRIORS:
         raise OptionError(f"mec: prior must be one of {PRIORS}, got {prior!r}")
-    points = jnp.asarray(points)
-    cage_vertices = jnp.asarray(cage_vertices)
-    dtype = floating_dtype(points, cage_vertices)
-    points = points.astype(dtype)
-    vertices = cage_vertices.astype(dtype)
+    points, vertices = promote(points, cage_vertices)
+    dtype = vertices.dtype
     config = NewtonConfig() if config is None else config
-    eps = default_rel_eps(dtype) if eps is None else float(eps)
+    eps = tolerances(dtype, eps).rel
     outside_tol = default_outside_tol(dtype) if outside_tol is None else float(outside_tol)
     groups = [FaceGroup(vertices, f) for f in _as_groups(faces)]
     diag = bbox_diagonal(vertices)
@@ -348,7 +288,7 @@ def mec(
 
 def default_outside_tol(dtype) -> float:
     """Default tolerance (relative to the diagonal) for points just outside the cage."""
-    return max(1e-9, default_rel_eps(dtype))
+    return max(1e-9, tolerances(dtype, None).rel)
 
 
 def distance_to_cage(points, vertices, triangles) -> np.ndarray:
@@ -437,24 +377,9 @@ def _compute(points, cage, *, prior="eq19", config=None, eps=None, outside_tol=N
     return {"weights": check_converged(weights, info["converged"], "mec")}
 
 
-register(
-    Method(
-        name="mec",
-        summary="Maximum entropy coordinates: positive, smooth, per-point convex Newton solve",
-        reference="Hormann, Sukumar 2008",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=True,
-            positive=True,
-            pointwise=True,
-            closed_form=False,
-            faces="tri-quad",
-            exterior=False,
-            smoothness="C-inf",
-        ),
-        compute=_compute,
-        options={"prior": choice("eq19", PRIORS), "config": Option(None, NewtonConfig), "eps": EPS,
-                 "outside_tol": OUTSIDE_TOL, "batch_size": BATCH_SIZE},  # fmt: skip
-        validate=_validate,
-    )
-)
+register(Method(
+    name="mec", summary="Maximum entropy coordinates: positive, smooth, per-point convex Newton solve",
+    reference="Hormann, Sukumar 2008", compute=_compute, validate=_validate,
+    properties=MethodProperties.of("lagrange linear_precision positive pointwise", "tri-quad", "C-inf"),
+    options=pointwise_options(prior=choice("eq19", PRIORS), config=Option(None, NewtonConfig), outside_tol=OUTSIDE_TOL),
+))  # fmt: skip

@@ -22,16 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float, Int
 
-from .._numerics import (
-    angle_from_sin_cos,
-    default_rel_eps,
-    floating_dtype,
-    plane_rel_eps,
-    safe_div,
-    safe_sqrt,
-    vdot,
-)
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, Option, register
+from .._numerics import safe_div, safe_sqrt, vdot
+from .._registry import Method, MethodProperties, Option, pointwise_options, register
 from ._mec import (
     OUTSIDE_TOL,
     check_converged,
@@ -42,7 +34,16 @@ from ._mec import (
     second_moments,
     winding_numbers,
 )
-from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame
+from ._kernels import (
+    TriangleSet,
+    face_snapping,
+    promote,
+    snap_to_cage,
+    spherical_mean_vector,
+    tolerances,
+    triangle_frame,
+    triangle_set,
+)
 from ._newton import CONVERGED, NewtonConfig, map_batches, newton_batch
 
 # relative volume (in machine epsilons) below which a face's normalized mean vector is not evaluated
@@ -91,7 +92,7 @@ def _near_outside(det, bary, tris: TriangleSet, out_len):
     return near & (height < 0) & (height >= -out_len)
 
 
-def _mlc_setup(x, tris: TriangleSet, rel_eps, plane_eps, outside_tol, published: bool = True):
+def _mlc_setup(x, tris: TriangleSet, tol, outside_tol, published: bool = True):
     """Per point: the averaged directions of the published construction (normalized face mean
     vectors) or of the fallback (unnormalized), the back-transform coefficients, and the
     on-cage coordinates."""
@@ -99,11 +100,8 @@ def _mlc_setup(x, tris: TriangleSet, rel_eps, plane_eps, outside_tol, published:
     dtype = tris.vertices.dtype
     e, normals, det = triangle_frame(x, tris)
     e_len = [safe_sqrt(vdot(ek, ek)) for ek in e]
-    norm_n = [safe_sqrt(vdot(n, n)) for n in normals]
-    theta = [angle_from_sin_cos(norm_n[k], vdot(e[(k + 1) % 3], e[(k + 2) % 3])) for k in range(3)]
-    scale = [safe_div(0.5 * theta[k], norm_n[k]) for k in range(3)]
-    mean_vec = tuple(sum(scale[k] * normals[k][j] for k in range(3)) for j in range(3))
-    on_face, skip, bary = face_snapping(normals, det, tris, rel_eps, plane_eps)
+    mean_vec, _, _ = spherical_mean_vector(normals, [vdot(e[(k + 1) % 3], e[(k + 2) % 3]) for k in range(3)])
+    on_face, skip, bary = face_snapping(normals, det, tris, tol)
     on_face = on_face | _near_outside(det, bary, tris, outside_tol * tris.diag)
     special = on_face | skip
     sign = jnp.where(special, 0.0, jnp.sign(det))
@@ -129,9 +127,9 @@ def _mlc_setup(x, tris: TriangleSet, rel_eps, plane_eps, outside_tol, published:
     face_scale = inv_mf if published else jnp.ones_like(inv_mf)
     w, inv_norm = average(face_scale)
 
-    weights_face = snap_to_cage(x, jnp.zeros(c, dtype), on_face, bary, tris, rel_eps)
+    weights_face = snap_to_cage(x, jnp.zeros(c, dtype), on_face, bary, tris, tol.rel)
     dist_sq = jnp.sum((tris.vertices - x[None, :]) ** 2, axis=1)
-    snapped = jnp.any(on_face) | (jnp.min(dist_sq) <= (rel_eps * tris.diag) ** 2)
+    snapped = jnp.any(on_face) | (jnp.min(dist_sq) <= (tol.rel * tris.diag) ** 2)
     dummy = dummy_directions(c, dtype)
     return {
         "w": jnp.where(snapped, dummy, w),
@@ -174,10 +172,10 @@ def _stage_averaged(d, tris, dtype, config):
     return lam, ok & positive & jnp.all(jnp.isfinite(lam), axis=1), steps
 
 
-def _fallback(xs, tris, rel_eps, plane_eps, outside_tol, dtype, config):
+def _fallback(xs, tris, tol, outside_tol, dtype, config):
     """Fallbacks for points whose published coordinates do not exist: the unnormalized
     averaging, else the vertex directions (both solved in one batched Newton solve)."""
-    d = jax.vmap(lambda x: _mlc_setup(x, tris, rel_eps, plane_eps, outside_tol, published=False))(xs)
+    d = jax.vmap(lambda x: _mlc_setup(x, tris, tol, outside_tol, published=False))(xs)
     e = tris.vertices[None, :, :] - xs[:, None, :]
     inv_d = safe_div(jnp.ones(e.shape[:2], dtype), safe_sqrt(jnp.sum(e * e, axis=2)))
     n = xs.shape[0]
@@ -215,9 +213,9 @@ def _on_failed(mask, fn, data, current, rows: int, rounds: int):
     return state
 
 
-def _mlc_block(xs, tris: TriangleSet, rel_eps, plane_eps, outside_tol, config):
+def _mlc_block(xs, tris: TriangleSet, tol, outside_tol, config):
     dtype = tris.vertices.dtype
-    d = jax.vmap(lambda x: _mlc_setup(x, tris, rel_eps, plane_eps, outside_tol))(xs)
+    d = jax.vmap(lambda x: _mlc_setup(x, tris, tol, outside_tol))(xs)
     snapped = d["snapped"]
     lam, ok, steps = _stage_averaged(d, tris, dtype, config)
     ok = ok & ~d["ill"]
@@ -225,7 +223,7 @@ def _mlc_block(xs, tris: TriangleSet, rel_eps, plane_eps, outside_tol, config):
     rows = max(1, min(b, 32))
     state = (lam, ok, steps, jnp.zeros(b, jnp.int8))
     def fallback(sub):
-        return _fallback(sub, tris, rel_eps, plane_eps, outside_tol, dtype, config)
+        return _fallback(sub, tris, tol, outside_tol, dtype, config)
 
     state = _on_failed(~ok & ~snapped, fallback, xs, state, rows, -(-b // rows))
     lam, ok, steps, fallback = state
@@ -293,20 +291,16 @@ def mlc(
     Differentiable in `points` and `cage_vertices` through the solution by implicit
     differentiation.
     """
-    points = jnp.asarray(points)
-    cage_vertices = jnp.asarray(cage_vertices)
-    dtype = floating_dtype(points, cage_vertices)
-    points = points.astype(dtype)
-    tris = TriangleSet(cage_vertices.astype(dtype), jnp.asarray(triangles, dtype=jnp.int32))
+    points, vertices = promote(points, cage_vertices)
+    tris = triangle_set(vertices, jnp.asarray(triangles, dtype=jnp.int32))
     config = NewtonConfig() if config is None else config
-    rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
-    outside_tol = default_outside_tol(dtype) if outside_tol is None else float(outside_tol)
-    plane_eps = plane_rel_eps(dtype)
+    tol = tolerances(vertices.dtype, eps)
+    outside_tol = default_outside_tol(vertices.dtype) if outside_tol is None else float(outside_tol)
     work = 3 * tris.triangles.shape[0] + 4 * tris.vertices.shape[0]
     block = default_block_size(work) if batch_size is None else int(batch_size)
 
     def kernel(xs):
-        return _mlc_block(xs, tris, rel_eps, plane_eps, outside_tol, config)
+        return _mlc_block(xs, tris, tol, outside_tol, config)
 
     weights, converged, residual, steps, fallback = map_batches(kernel, points, block)
     if return_info:
@@ -326,24 +320,9 @@ def _compute(points, cage, *, config=None, eps=None, outside_tol=None, batch_siz
     return {"weights": check_converged(weights, info["converged"], "mlc"), "fallback": info["fallback"]}
 
 
-register(
-    Method(
-        name="mlc",
-        summary="Maximum likelihood coordinates: positive, smooth, cage-aware, per-point Newton solve",
-        reference="Chang, Deng, Hormann 2023; Ströter et al. 2024, Sec. 7.2",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=True,
-            positive=True,
-            pointwise=True,
-            closed_form=False,
-            faces="triangles",
-            exterior=False,
-            smoothness="C-inf",
-        ),
-        compute=_compute,
-        options={"config": Option(None, NewtonConfig), "eps": EPS, "outside_tol": OUTSIDE_TOL,
-                 "batch_size": BATCH_SIZE},  # fmt: skip
-        validate=_validate,
-    )
-)
+register(Method(
+    name="mlc", summary="Maximum likelihood coordinates: positive, smooth, cage-aware, per-point Newton solve",
+    reference="Chang, Deng, Hormann 2023; Ströter et al. 2024, Sec. 7.2", compute=_compute, validate=_validate,
+    properties=MethodProperties.of("lagrange linear_precision positive pointwise", "triangles", "C-inf"),
+    options=pointwise_options(config=Option(None, NewtonConfig), outside_tol=OUTSIDE_TOL),
+))  # fmt: skip

@@ -12,107 +12,23 @@ points keep full relative accuracy.
 
 from __future__ import annotations
 
-import functools
 import math
 from fractions import Fraction
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._chunk import map_points
-from .._numerics import (
-    angle_from_sin_cos,
-    bbox_diagonal,
-    default_rel_eps,
-    floating_dtype,
-    plane_rel_eps,
-    safe_div,
-    safe_sqrt,
-    soa,
-    static_float,
-    static_int,
-    vcross,
-    vdot,
-    vsub,
+from .._numerics import safe_div, safe_sqrt, vcross, vdot, vsub
+from .._registry import Method, MethodProperties, pointwise_options, register
+from ._kernels import (
+    TriangleSet,
+    face_snapping,
+    normalized,
+    pointwise,
+    snap_to_cage,
+    spherical_mean_vector,
+    triangle_set,
 )
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, register
-
-
-class TriangleSet:
-    """Point-independent data of a triangle cage in structure-of-arrays layout.
-
-    Built once per call (under jit it is traced once); each field is a tuple of ``(t,)``
-    arrays so that per-point kernels vectorize over the triangles.
-    """
-
-    def __init__(self, vertices: Float[Array, "c 3"], triangles: Int[Array, "t 3"]):
-        self.vertices = vertices
-        self.triangles = triangles
-        corners = vertices[triangles]  # (t, 3, 3)
-        self.corners = tuple(soa(corners[:, k]) for k in range(3))
-        p0, p1, p2 = self.corners
-        self.face_normal = vcross(vsub(p1, p0), vsub(p2, p0))  # length = twice the area
-        area2 = safe_sqrt(vdot(self.face_normal, self.face_normal))
-        self.area2 = jnp.where(area2 > 0, area2, 1.0)  # degenerate faces are rejected upstream
-        edge_len = [safe_sqrt(vdot(d, d)) for d in (vsub(p2, p1), vsub(p0, p2), vsub(p1, p0))]
-        self.edge_len = tuple(jnp.where(length > 0, length, 1.0) for length in edge_len)
-        # corner-major incidence: row k*t + f maps corner k of triangle f to its vertex; a
-        # dense matmul with it is much faster than a batched scatter-add
-        self.incidence = jax.nn.one_hot(triangles.T.reshape(-1), vertices.shape[0], dtype=vertices.dtype)
-        self.diag = bbox_diagonal(vertices)
-        # edge opposite corner k, p_{k+2} - p_{k+1}: exact, not a difference of offsets
-        self.edges = (vsub(p2, p1), vsub(p0, p2), vsub(p1, p0))
-
-
-def triangle_frame(x: Float[Array, " 3"], tris: TriangleSet):
-    """Offsets ``e_k = p_k - x``, ``N_k = e_{k+1} x e_{k+2}`` and ``det = e_0 . N_0``.
-
-    ``det`` is six times the signed volume of the tetrahedron ``(x, p0, p1, p2)``: positive when
-    ``x`` is on the inner side of an outward triangle.
-    """
-    e = tuple(vsub(p, x) for p in tris.corners)
-    normals = (vcross(e[1], e[2]), vcross(e[2], e[0]), vcross(e[0], e[1]))
-    return e, normals, vdot(e[0], normals[0])
-
-
-def face_snapping(normals, det, tris: TriangleSet, rel_eps: float, plane_eps: float):
-    """Classify a point against each triangle's plane.
-
-    Returns ``(on_face, in_plane_outside, bary)``: ``on_face`` (t,) marks triangles containing
-    the point up to ``rel_eps`` times the cage diagonal; ``in_plane_outside`` marks triangles
-    whose plane passes within ``plane_eps`` times the point's distance beyond the triangle's
-    edges (their contribution is O(that ratio) and the closed form evaluates it as 0/0);
-    ``bary`` are the barycentric coordinates of the point's projection on each plane.
-    """
-    height = det / tris.area2  # signed distance to the plane
-    area_sq = tris.area2 * tris.area2
-    bary = tuple(vdot(n, tris.face_normal) / area_sq for n in normals)
-    inside = (bary[0] >= -rel_eps) & (bary[1] >= -rel_eps) & (bary[2] >= -rel_eps)
-    beyond = jnp.maximum(
-        jnp.maximum(-bary[0] / tris.edge_len[0], -bary[1] / tris.edge_len[1]),
-        -bary[2] / tris.edge_len[2],
-    ) * tris.area2
-    on_face = inside & (jnp.abs(height) <= rel_eps * tris.diag)
-    in_plane_outside = (~inside) & (jnp.abs(height) <= plane_eps * beyond)
-    return on_face, in_plane_outside, bary
-
-
-def snap_to_cage(x, weights, on_face, bary, tris: TriangleSet, rel_eps: float):
-    """Replace ``weights`` by the Kronecker delta at a vertex, or the barycentric coordinates of
-    the first triangle containing ``x``, when ``x`` lies on the cage (within ``rel_eps``)."""
-    c = tris.vertices.shape[0]
-    dist_sq = jnp.sum((tris.vertices - x[None, :]) ** 2, axis=1)
-    nearest = jnp.argmin(dist_sq)
-    at_vertex = dist_sq[nearest] <= (rel_eps * tris.diag) ** 2
-    face = jnp.argmax(on_face)
-    face_bary = jnp.stack([jnp.maximum(b[face], 0.0) for b in bary])
-    face_bary = face_bary / jnp.sum(face_bary)
-    on_face_weights = face_bary @ jax.nn.one_hot(tris.triangles[face], c, dtype=weights.dtype)
-    vertex_weights = jax.nn.one_hot(nearest, c, dtype=weights.dtype)
-    weights = jnp.where(jnp.any(on_face), on_face_weights, weights)
-    return jnp.where(at_vertex, vertex_weights, weights)
 
 
 # theta / sin(theta) - 1 = sum_j a_j theta^(2j), a_j = (-1)^(j+1) (2^(2j) - 2) B_(2j) / (2j)!
@@ -158,7 +74,7 @@ def small_angle_weights(d, sin, cos, theta, det):
     return out
 
 
-def triangle_weights(x, tris: TriangleSet, rel_eps: float, plane_eps: float):
+def triangle_weights(x, tris: TriangleSet, tol):
     """Unnormalized per-corner MVC weights of every triangle (3 arrays ``(t,)``, corner-major)
     and the on-face classification ``(on_face, bary)`` of `face_snapping`.
 
@@ -167,16 +83,13 @@ def triangle_weights(x, tris: TriangleSet, rel_eps: float, plane_eps: float):
     under small angles use `small_angle_weights`.
     """
     e = tuple(vsub(p, x) for p in tris.corners)
-    normals = tuple(vcross(e[(k + 1) % 3], tris.edges[k]) for k in range(3))
-    det = vdot(e[0], tris.face_normal)
-    norm_n = [safe_sqrt(vdot(n, n)) for n in normals]
+    normals = tuple(vcross(tris.edge[k], e[(k + 1) % 3]) for k in range(3))
+    det = vdot(e[0], tris.normal2)
     dots = [vdot(e[(k + 1) % 3], e[(k + 2) % 3]) for k in range(3)]
     # theta_k: angle subtended at x by the edge opposite corner k
-    theta = [angle_from_sin_cos(norm_n[k], dots[k]) for k in range(3)]
-    scale = [safe_div(0.5 * theta[k], norm_n[k]) for k in range(3)]
-    mean_vec = tuple(sum(scale[k] * normals[k][j] for k in range(3)) for j in range(3))
+    mean_vec, norm_n, theta = spherical_mean_vector(normals, dots)
 
-    on_face, skip, bary = face_snapping(normals, det, tris, rel_eps, plane_eps)
+    on_face, skip, bary = face_snapping(normals, det, tris, tol)
     special = on_face | skip
     det_safe = jnp.where(special, 1.0, det)
     weights = [vdot(n, mean_vec) / det_safe for n in normals]
@@ -192,12 +105,15 @@ def triangle_weights(x, tris: TriangleSet, rel_eps: float, plane_eps: float):
     return weights, on_face, bary
 
 
-def _mvc_point(x, tris: TriangleSet, rel_eps: float, plane_eps: float):
-    contrib, on_face, bary = triangle_weights(x, tris, rel_eps, plane_eps)
-    w = jnp.concatenate(contrib) @ tris.incidence
-    total = jnp.sum(w)
-    weights = w / jnp.where(total == 0, 1.0, total)
-    return snap_to_cage(x, weights, on_face, bary, tris, rel_eps)
+def _mvc_point(x, tris: TriangleSet, tol):
+    contrib, on_face, bary = triangle_weights(x, tris, tol)
+    weights = normalized(jnp.concatenate(contrib) @ tris.incidence)
+    return snap_to_cage(x, weights, on_face, bary, tris, tol.rel)
+
+
+def _prepare(vertices, triangles, tol):
+    tris = triangle_set(vertices, jnp.asarray(triangles, dtype=jnp.int32))
+    return tris, tris.triangles.shape[0]
 
 
 def mvc(
@@ -233,45 +149,12 @@ def mvc(
     Compiled on first call (jitted, options static), vmap-able, and differentiable in `points`
     and `cage_vertices`, with finite gradients on faces, edges and vertices.
     """
-    return _mvc(points, cage_vertices, triangles, eps=static_float(eps), batch_size=static_int(batch_size))
+    return pointwise(_mvc_point, _prepare, points, cage_vertices, triangles, eps=eps, batch_size=batch_size)
 
 
-@functools.partial(jax.jit, static_argnames=("eps", "batch_size"))
-def _mvc(points, cage_vertices, triangles, *, eps: float | None, batch_size: int | None):
-    points = jnp.asarray(points)
-    cage_vertices = jnp.asarray(cage_vertices)
-    dtype = floating_dtype(points, cage_vertices)
-    points = points.astype(dtype)
-    tris = TriangleSet(cage_vertices.astype(dtype), jnp.asarray(triangles, dtype=jnp.int32))
-    rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
-    plane_eps = plane_rel_eps(dtype)
-
-    def kernel(x):
-        return _mvc_point(x, tris, rel_eps, plane_eps)
-
-    return map_points(kernel, points, batch_size=batch_size, work_per_point=tris.triangles.shape[0])
-
-
-def _compute(points, cage, *, eps=None, batch_size=None):
-    return {"weights": mvc(points, cage.vertices, cage.all_triangles, eps=eps, batch_size=batch_size)}
-
-
-register(
-    Method(
-        name="mvc",
-        summary="Mean value coordinates: closed form, smooth inside, defined everywhere",
-        reference="Floater, Kós, Reimers 2005; Ju, Schaefer, Warren 2005",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=True,
-            positive=False,
-            pointwise=True,
-            closed_form=True,
-            faces="triangles",
-            exterior=True,
-            smoothness="C-inf",
-        ),
-        compute=_compute,
-        options={"eps": EPS, "batch_size": BATCH_SIZE},
-    )
-)
+register(Method.of(
+    mvc, "mvc", "Mean value coordinates: closed form, smooth inside, defined everywhere",
+    "Floater, Kós, Reimers 2005; Ju, Schaefer, Warren 2005",
+    MethodProperties.of("lagrange linear_precision pointwise closed_form exterior", "triangles", "C-inf"),
+    options=pointwise_options(),
+))  # fmt: skip

@@ -12,27 +12,24 @@ all triangles (Moller-Trumbore) in blocks of directions (memory bounded).
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._chunk import map_points
 from .._errors import OutsideCageError
-from .._numerics import (
-    default_rel_eps,
-    floating_dtype,
-    is_traced,
-    plane_rel_eps,
-    safe_div,
-    vcross,
-    vdot,
-    vsub,
+from .._numerics import floating_dtype, is_traced, safe_div, vcross, vdot, vsub
+from .._registry import Method, MethodProperties, pointwise_options, positive_int, register
+from ._kernels import (
+    TriangleSet,
+    face_snapping,
+    normalized,
+    pointwise,
+    snap_to_cage,
+    tolerances,
+    triangle_frame,
+    triangle_set,
 )
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, positive_int, register
-from ._mvc import TriangleSet, face_snapping, snap_to_cage, triangle_frame
 
 # 6 * 16^2: in bench_reference_ratios its largest discretization error on Spot (against 4x the
 # directions) equals that of 6 * 24^2 = 3456 (3.3e-3, set by visibility events) at 2.25x less work;
@@ -62,9 +59,7 @@ def points_outside(points, vertices, triangles, rel_eps: float) -> np.ndarray:
 def check_inside(points, vertices, triangles, eps: float | None, method: str = "pmvc") -> None:
     """Raise `OutsideCageError` naming the points outside the cage (see `points_outside`)."""
     p = np.asarray(points)
-    dtype = floating_dtype(p, np.asarray(vertices))
-    rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
-    bad = points_outside(p, vertices, triangles, rel_eps)
+    bad = points_outside(p, vertices, triangles, tolerances(floating_dtype(p, np.asarray(vertices)), eps).rel)
     if len(bad):
         shown = ", ".join(str(int(i)) for i in bad[:10]) + (", ..." if len(bad) > 10 else "")
         raise OutsideCageError(
@@ -133,19 +128,35 @@ def _block_hits(x, dirs, omega, tris: TriangleSet, bary_tol: float):
     return jnp.concatenate([jnp.sum(scale * b, axis=0) for b in (b0, b1, b2)])  # (3t,)
 
 
-def _pmvc_point(x, tris: TriangleSet, dirs, omega, bary_tol, rel_eps, plane_eps):
+def _pmvc_point(x, data, tol):
+    tris, dirs, omega, bary_tol = data
+
     def body(acc, block):
         bd, bo = block
         return acc + _block_hits(x, bd, bo, tris, bary_tol), None
 
     acc0 = jnp.zeros((3 * tris.triangles.shape[0],), dtype=x.dtype)
     acc, _ = jax.lax.scan(body, acc0, (dirs, omega))
-    w = acc @ tris.incidence
-    total = jnp.sum(w)
-    weights = w / jnp.where(total == 0, 1.0, total)
+    weights = normalized(acc @ tris.incidence)
     _, normals, det = triangle_frame(x, tris)
-    on_face, _, bary = face_snapping(normals, det, tris, rel_eps, plane_eps)
-    return snap_to_cage(x, weights, on_face, bary, tris, rel_eps)
+    on_face, _, bary = face_snapping(normals, det, tris, tol)
+    return snap_to_cage(x, weights, on_face, bary, tris, tol.rel)
+
+
+def _prepare(vertices, triangles, tol, *, n_directions: int):
+    tris = triangle_set(vertices, jnp.asarray(triangles, dtype=jnp.int32))
+    dtype = vertices.dtype
+    dirs, omega = cube_map_directions(_resolution(n_directions))
+    t = tris.triangles.shape[0]
+    block = max(1, min(len(dirs), _PAIRS_PER_BLOCK // max(t, 1)))
+    n_blocks = -(-len(dirs) // block)
+    pad = n_blocks * block - len(dirs)
+    dirs = np.concatenate([dirs, np.repeat(dirs[:1], pad, axis=0)])  # zero-weight padding
+    omega = np.concatenate([omega, np.zeros(pad)])
+    dirs = jnp.asarray(dirs.reshape(n_blocks, block, 3), dtype=dtype)
+    omega = jnp.asarray(omega.reshape(n_blocks, block), dtype=dtype)
+    bary_tol = float(1e2 * np.finfo(np.dtype(dtype)).eps)
+    return (tris, dirs, omega, bary_tol), block * t
 
 
 def pmvc(
@@ -187,64 +198,17 @@ def pmvc(
         raise ValueError(f"n_directions must be at least 6, got {n_directions}")
     if not is_traced(points, cage_vertices, triangles):
         check_inside(points, cage_vertices, triangles, eps)
-    return _pmvc(points, cage_vertices, triangles, n_directions=int(n_directions),
-                 eps=None if eps is None else float(eps),
-                 batch_size=None if batch_size is None else int(batch_size))  # fmt: skip
-
-
-@functools.partial(jax.jit, static_argnames=("n_directions", "eps", "batch_size"))
-def _pmvc(points, cage_vertices, triangles, *, n_directions: int, eps: float | None, batch_size: int | None):
-    points = jnp.asarray(points)
-    cage_vertices = jnp.asarray(cage_vertices)
-    dtype = floating_dtype(points, cage_vertices)
-    points = points.astype(dtype)
-    tris = TriangleSet(cage_vertices.astype(dtype), jnp.asarray(triangles, dtype=jnp.int32))
-    dirs, omega = cube_map_directions(_resolution(n_directions))
-    t = tris.triangles.shape[0]
-    block = max(1, min(len(dirs), _PAIRS_PER_BLOCK // max(t, 1)))
-    n_blocks = -(-len(dirs) // block)
-    pad = n_blocks * block - len(dirs)
-    dirs = np.concatenate([dirs, np.repeat(dirs[:1], pad, axis=0)])  # zero-weight padding
-    omega = np.concatenate([omega, np.zeros(pad)])
-    dirs = jnp.asarray(dirs.reshape(n_blocks, block, 3), dtype=dtype)
-    omega = jnp.asarray(omega.reshape(n_blocks, block), dtype=dtype)
-    rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
-    plane_eps = plane_rel_eps(dtype)
-    bary_tol = float(1e2 * np.finfo(np.dtype(dtype)).eps)
-
-    def kernel(x):
-        return _pmvc_point(x, tris, dirs, omega, bary_tol, rel_eps, plane_eps)
-
-    return map_points(kernel, points, batch_size=batch_size, work_per_point=block * t)
-
-
-def _compute(points, cage, *, n_directions=DEFAULT_DIRECTIONS, eps=None, batch_size=None):
-    weights = pmvc(points, cage.vertices, cage.all_triangles, n_directions=n_directions, eps=eps,
-                   batch_size=batch_size)  # fmt: skip
-    return {"weights": weights}
+    return pointwise(_pmvc_point, _prepare, points, cage_vertices, triangles, eps=eps, batch_size=batch_size,
+                     n_directions=int(n_directions))  # fmt: skip
 
 
 def _validate(points, cage, *, eps=None, **_):
     check_inside(points, cage.vertices, cage.all_triangles, eps)
 
 
-register(
-    Method(
-        name="pmvc",
-        summary="Positive mean value coordinates: MVC over the visible cage (ray-cast quadrature)",
-        reference="Lipman, Kopf, Cohen-Or, Levin 2007",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=True,
-            positive=True,
-            pointwise=True,
-            closed_form=False,
-            faces="triangles",
-            exterior=False,
-            smoothness="C0",
-        ),
-        compute=_compute,
-        options={"n_directions": positive_int(DEFAULT_DIRECTIONS, 6), "eps": EPS, "batch_size": BATCH_SIZE},
-        validate=_validate,
-    )
-)
+register(Method.of(
+    pmvc, "pmvc", "Positive mean value coordinates: MVC over the visible cage (ray-cast quadrature)",
+    "Lipman, Kopf, Cohen-Or, Levin 2007",
+    MethodProperties.of("lagrange linear_precision positive pointwise", "triangles", "C0"),
+    options=pointwise_options(n_directions=positive_int(DEFAULT_DIRECTIONS, 6)), validate=_validate,
+))  # fmt: skip

@@ -41,16 +41,12 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, register
-from ._green import (
-    FaceSet,
-    _on_cage_mask,
-    face_set,
-    green_face_terms,
-    lipman_stretch,
-    signed_solid_angle_fraction,
-    unit_normals,
-)
+from .._registry import Method, MethodProperties, pointwise_options, register
+from ._green import green_face_terms, lipman_stretch, unit_normals
+from ._kernels import TriangleSet as FaceSet
+from ._kernels import on_cage_mask as _on_cage_mask
+from ._kernels import signed_solid_angle_fraction
+from ._kernels import triangle_set as face_set
 
 _HALF = 3  # grid of 2 * _HALF + 1 samples per axis
 _GRADING = 3.0
@@ -339,37 +335,15 @@ def qgc_deform(
     return out
 
 
-def _compute(points, cage, *, eps=None, batch_size=None):
-    phi, psi, psi_quad = qgc(
-        points, cage.vertices, cage.triangles, cage.quads, eps=eps, batch_size=batch_size
-    )
-    return {"weights": phi, "psi": psi, "psi_quad": psi_quad}
-
-
 def _pose(binding, deformed_vertices):
     cage = binding.cage
     return qgc_deform(binding.weights, binding.extra["psi"], binding.extra["psi_quad"], cage.vertices,
                       deformed_vertices, cage.triangles, cage.quads)  # fmt: skip
 
 
-register(
-    Method(
-        name="qgc",
-        summary="Green coordinates for tri-quad cages: per-corner quad terms, exact identity reproduction",
-        reference="Thiery & Boubekeur 2022 (QGC); global projection of Xiao & Chen 2025",
-        properties=MethodProperties(
-            lagrange=False,
-            linear_precision=True,
-            positive=False,
-            pointwise=True,
-            closed_form=False,
-            faces="tri-quad",
-            exterior=False,
-            smoothness="C-inf",
-            normal_control=True,
-        ),
-        compute=_compute,
-        pose=_pose,
-        options={"eps": EPS, "batch_size": BATCH_SIZE},
-    )
-)
+register(Method.of(
+    qgc, "qgc", "Green coordinates for tri-quad cages: per-corner quad terms, exact identity reproduction",
+    "Thiery & Boubekeur 2022 (QGC); global projection of Xiao & Chen 2025",
+    MethodProperties.of("linear_precision pointwise normal_control", "tri-quad", "C-inf"),
+    outputs=("weights", "psi", "psi_quad"), pose=_pose, options=pointwise_options(),
+))  # fmt: skip

@@ -14,30 +14,25 @@ reproduction is exact by construction, whatever the quality of ``lambda``.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._chunk import map_points
-from .._numerics import (
-    angle_from_sin_cos,
-    bbox_diagonal,
-    default_rel_eps,
-    floating_dtype,
-    plane_rel_eps,
-    safe_div,
-    safe_sqrt,
-    soa,
-    static_float,
-    static_int,
-    vcross,
-    vdot,
-    vsub,
+from .._errors import CagejaxError
+from .._numerics import bbox_diagonal, safe_div, safe_sqrt, vcross, vdot, vsub
+from .._registry import Method, MethodProperties, pointwise_options, positive_int, register
+from ._kernels import (
+    FaceGroup,
+    arc_scale,
+    bilinear_basis,
+    closest_on_segment,
+    face_barycentric,
+    normalized,
+    pointwise,
+    snap_to_vertex,
+    triangle_set,
 )
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, positive_int, register
-from ._mvc import TriangleSet, triangle_weights
+from ._mvc import triangle_weights
 
 DEFAULT_SAMPLES = 4  # the reference's "SAMPLING FOR SUBMISSION": 2n+1 = 9 nodes per axis
 
@@ -50,14 +45,11 @@ def _vadd(*vs):
     return tuple(sum(v[j] for v in vs) for j in range(3))
 
 
-class QuadSet:
-    """Point-independent data of the quads, structure-of-arrays over the quads."""
+class QuadSet(FaceGroup):
+    """`FaceGroup` of the quads with the bilinear corner normals ``d_u q x d_v q``."""
 
     def __init__(self, vertices: Float[Array, "c 3"], quads: Int[Array, "q 4"]):
-        self.vertices = vertices
-        self.quads = quads
-        corners = vertices[quads]  # (q, 4, 3)
-        self.corners = tuple(soa(corners[:, k]) for k in range(4))
+        super().__init__(vertices, quads)
         q = self.corners
         # corner normals (q_{k+1} - q_k) x (q_{k-1} - q_k) = d_u q x d_v q at the corners
         self.corner_normals = tuple(
@@ -66,13 +58,6 @@ class QuadSet:
         self.mean_normal = _vadd(*self.corner_normals)
         nl = safe_sqrt(vdot(self.mean_normal, self.mean_normal))
         self.mean_normal_len = jnp.where(nl > 0, nl, 1.0)
-        self.edge_len_sq = tuple(vdot(d, d) for d in (vsub(q[(k + 1) % 4], q[k]) for k in range(4)))
-        self.incidence = jax.nn.one_hot(quads.T.reshape(-1), vertices.shape[0], dtype=vertices.dtype)
-
-
-def bilinear_basis(u, v):
-    """``b(u, v) = ((1-u)(1-v), u(1-v), uv, (1-u)v)``."""
-    return (1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v
 
 
 def _patch_point(e, u, v):
@@ -154,7 +139,7 @@ def _graded_nodes(c, n: int):
     return nodes, weights
 
 
-def _quad_weights(x, quads: QuadSet, n_samples: int, rel_eps: float, plane_eps: float, diag):
+def _quad_weights(x, quads: QuadSet, n_samples: int, tol, diag):
     """Per-quad, per-corner weights (unnormalized MVC contributions), on-patch flags and the
     bilinear weights of the on-patch points."""
     e = tuple(vsub(c, x) for c in quads.corners)
@@ -167,9 +152,7 @@ def _quad_weights(x, quads: QuadSet, n_samples: int, rel_eps: float, plane_eps: 
     mean = (0.0, 0.0, 0.0)
     for k in range(4):
         n_k = cr(k, (k + 1) % 4)
-        len_k = safe_sqrt(vdot(n_k, n_k))
-        theta = angle_from_sin_cos(len_k, vdot(e[k], e[(k + 1) % 4]))
-        mean = _vadd(mean, _vscale(safe_div(0.5 * theta, len_k), n_k))
+        mean = _vadd(mean, _vscale(arc_scale(n_k, vdot(e[k], e[(k + 1) % 4]))[0], n_k))
 
     # D_j = det of the columns other than j (in order); nu = (-D0, D1, -D2, D3) spans the null space
     w0_num = [0.0] * 4
@@ -207,12 +190,11 @@ def _quad_weights(x, quads: QuadSet, n_samples: int, rel_eps: float, plane_eps: 
     weights = [w0[k] + lam * nu[k] for k in range(4)]
 
     # on the patch: project along the mean normal and check the distance
-    tol = rel_eps * diag
     params, oks = line_patch_params(e, quads.mean_normal)
     on_patch = jnp.zeros(uc.shape, dtype=bool)
     best_u, best_v = uc, vc
     best_dist = jnp.full(uc.shape, jnp.inf, dtype=uc.dtype)
-    slack = 1e2 * rel_eps  # on the patch up to rounding of the parameters
+    slack = 1e2 * tol.rel  # on the patch up to rounding of the parameters
     for (pu, pv), ok in zip(params, oks, strict=True):
         inside = ok & (pu >= -slack) & (pu <= 1 + slack) & (pv >= -slack) & (pv <= 1 + slack)
         off = _patch_point(e, pu, pv)
@@ -221,7 +203,7 @@ def _quad_weights(x, quads: QuadSet, n_samples: int, rel_eps: float, plane_eps: 
         best_dist = jnp.where(better, dist, best_dist)
         best_u = jnp.where(better, pu, best_u)
         best_v = jnp.where(better, pv, best_v)
-    on_patch = best_dist <= tol
+    on_patch = best_dist <= tol.rel * diag
     patch_b = bilinear_basis(jnp.clip(best_u, 0.0, 1.0), jnp.clip(best_v, 0.0, 1.0))
 
     # near the plane of a (nearly) planar quad but outside it: the contribution is
@@ -229,45 +211,48 @@ def _quad_weights(x, quads: QuadSet, n_samples: int, rel_eps: float, plane_eps: 
     height = 2.0 * safe_sqrt(nu_sq) / quads.mean_normal_len
     seg = []
     for k in range(4):
-        edge = vsub(e[(k + 1) % 4], e[k])
-        s = jnp.clip(safe_div(-vdot(e[k], edge), quads.edge_len_sq[k]), 0.0, 1.0)
-        closest = _vadd(e[k], _vscale(s, edge))
+        closest, _ = closest_on_segment(e[k], vsub(e[(k + 1) % 4], e[k]), quads.edge_len_sq[k])
         seg.append(safe_sqrt(vdot(closest, closest)))
     beyond = jnp.minimum(jnp.minimum(seg[0], seg[1]), jnp.minimum(seg[2], seg[3]))
-    skip = (~on_patch) & (height <= plane_eps * beyond)
+    skip = (~on_patch) & (height <= tol.plane * beyond)
     weights = [jnp.where(skip | on_patch, 0.0, w) for w in weights]
     return weights, on_patch, patch_b
 
 
-def _qmvc_point(x, tris: TriangleSet | None, quads: QuadSet | None, n_samples, rel_eps, plane_eps, diag,
-                vertices):  # fmt: skip
+def _qmvc_point(x, data, tol):
+    tris, quads, n_samples, vertices, diag = data
     c = vertices.shape[0]
     w = jnp.zeros((c,), dtype=vertices.dtype)
     snapped = jnp.zeros((c,), dtype=vertices.dtype)
     is_snapped = jnp.array(False)
     if quads is not None:
-        qw, on_patch, patch_b = _quad_weights(x, quads, n_samples, rel_eps, plane_eps, diag)
+        qw, on_patch, patch_b = _quad_weights(x, quads, n_samples, tol, diag)
         w = w + jnp.concatenate(qw) @ quads.incidence
         qi = jnp.argmax(on_patch)
-        one_hot = jax.nn.one_hot(quads.quads[qi], c, dtype=w.dtype)
+        one_hot = jax.nn.one_hot(quads.faces[qi], c, dtype=w.dtype)
         snapped = jnp.stack([pb[qi] for pb in patch_b]) @ one_hot
         is_snapped = jnp.any(on_patch)
     if tris is not None:
-        contrib, on_face, bary = triangle_weights(x, tris, rel_eps, plane_eps)
+        contrib, on_face, bary = triangle_weights(x, tris, tol)
         w = w + jnp.concatenate(contrib) @ tris.incidence
-        fi = jnp.argmax(on_face)
-        face_bary = jnp.stack([jnp.maximum(b[fi], 0.0) for b in bary])
-        face_bary = face_bary / jnp.sum(face_bary)
-        tri_snapped = face_bary @ jax.nn.one_hot(tris.triangles[fi], c, dtype=w.dtype)
-        snapped = jnp.where(jnp.any(on_face), tri_snapped, snapped)
+        snapped = jnp.where(jnp.any(on_face), face_barycentric(on_face, bary, tris, w.dtype), snapped)
         is_snapped = is_snapped | jnp.any(on_face)
-    total = jnp.sum(w)
-    weights = w / jnp.where(total == 0, 1.0, total)
-    weights = jnp.where(is_snapped, snapped, weights)
-    dist_sq = jnp.sum((vertices - x[None, :]) ** 2, axis=1)
-    nearest = jnp.argmin(dist_sq)
-    at_vertex = dist_sq[nearest] <= (rel_eps * diag) ** 2
-    return jnp.where(at_vertex, jax.nn.one_hot(nearest, c, dtype=weights.dtype), weights)
+    weights = jnp.where(is_snapped, snapped, normalized(w))
+    return snap_to_vertex(x, weights, vertices, tol.rel * diag)[0]
+
+
+def _prepare(vertices, faces, tol, *, n_samples: int):
+    triangles, quads = faces
+    tri = None if triangles is None else jnp.asarray(triangles, dtype=jnp.int32).reshape(-1, 3)
+    qd = None if quads is None else jnp.asarray(quads, dtype=jnp.int32).reshape(-1, 4)
+    tris = triangle_set(vertices, tri) if tri is not None and tri.shape[0] else None
+    quadset = QuadSet(vertices, qd) if qd is not None and qd.shape[0] else None
+    if tris is None and quadset is None:
+        raise CagejaxError("qmvc needs at least one triangle or quad")
+    m = 2 * n_samples + 1
+    work = (0 if tri is None else tri.shape[0]) + (0 if qd is None else qd.shape[0] * (m * m + 8))
+    diag = tris.diag if tris is not None else bbox_diagonal(vertices)
+    return (tris, quadset, n_samples, vertices, diag), work
 
 
 def qmvc(
@@ -308,59 +293,13 @@ def qmvc(
     """
     if int(n_samples) != n_samples or int(n_samples) < 1:
         raise ValueError(f"n_samples must be a positive integer, got {n_samples}")
-    return _qmvc(points, cage_vertices, triangles, quads, n_samples=int(n_samples), eps=static_float(eps),
-                 batch_size=static_int(batch_size))  # fmt: skip
+    return pointwise(_qmvc_point, _prepare, points, cage_vertices, (triangles, quads), eps=eps,
+                     batch_size=batch_size, n_samples=int(n_samples))  # fmt: skip
 
 
-@functools.partial(jax.jit, static_argnames=("n_samples", "eps", "batch_size"))
-def _qmvc(points, cage_vertices, triangles, quads, *, n_samples: int, eps: float | None,
-          batch_size: int | None):  # fmt: skip
-    points = jnp.asarray(points)
-    cage_vertices = jnp.asarray(cage_vertices)
-    dtype = floating_dtype(points, cage_vertices)
-    points = points.astype(dtype)
-    vertices = cage_vertices.astype(dtype)
-    tri = None if triangles is None else jnp.asarray(triangles, dtype=jnp.int32).reshape(-1, 3)
-    qd = None if quads is None else jnp.asarray(quads, dtype=jnp.int32).reshape(-1, 4)
-    tris = TriangleSet(vertices, tri) if tri is not None and tri.shape[0] else None
-    quadset = QuadSet(vertices, qd) if qd is not None and qd.shape[0] else None
-    if tris is None and quadset is None:
-        raise ValueError("qmvc needs at least one triangle or quad")
-    rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
-    plane_eps = plane_rel_eps(dtype)
-    diag = bbox_diagonal(vertices)
-    m = 2 * int(n_samples) + 1
-    work = (0 if tri is None else tri.shape[0]) + (0 if qd is None else qd.shape[0] * (m * m + 8))
-
-    def kernel(x):
-        return _qmvc_point(x, tris, quadset, int(n_samples), rel_eps, plane_eps, diag, vertices)
-
-    return map_points(kernel, points, batch_size=batch_size, work_per_point=work)
-
-
-def _compute(points, cage, *, n_samples=DEFAULT_SAMPLES, eps=None, batch_size=None):
-    return {
-        "weights": qmvc(points, cage.vertices, cage.triangles, cage.quads, n_samples=n_samples, eps=eps,
-                        batch_size=batch_size)  # fmt: skip
-    }
-
-
-register(
-    Method(
-        name="qmvc",
-        summary="Mean value coordinates for tri-quad cages with bilinear (non-planar) quads",
-        reference="Thiery, Memari, Boubekeur 2018",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=True,
-            positive=False,
-            pointwise=True,
-            closed_form=False,  # Riemann-sum estimate of the null-space coefficient
-            faces="tri-quad",
-            exterior=True,
-            smoothness="C0",
-        ),
-        compute=_compute,
-        options={"n_samples": positive_int(DEFAULT_SAMPLES), "eps": EPS, "batch_size": BATCH_SIZE},
-    )
-)
+register(Method.of(
+    qmvc, "qmvc", "Mean value coordinates for tri-quad cages with bilinear (non-planar) quads",
+    "Thiery, Memari, Boubekeur 2018",  # not closed form: Riemann-sum estimate of the null-space coefficient
+    MethodProperties.of("lagrange linear_precision pointwise exterior", "tri-quad", "C0"),
+    options=pointwise_options(n_samples=positive_int(DEFAULT_SAMPLES)),
+))  # fmt: skip

@@ -15,7 +15,6 @@ the great circles through ``u_i`` and ``u_{i+1}`` (Langer et al. 2006, Sec. 3-4)
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 
 import jax
@@ -23,24 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._chunk import map_points
 from .._errors import CagejaxError
-from .._numerics import (
-    angle_from_sin_cos,
-    bbox_diagonal,
-    default_rel_eps,
-    floating_dtype,
-    plane_rel_eps,
-    safe_div,
-    safe_sqrt,
-    soa,
-    static_float,
-    static_int,
-    vcross,
-    vdot,
-    vsub,
-)
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, real, register
+from .._numerics import safe_div, safe_sqrt, vcross, vdot, vsub
+from .._registry import Method, MethodProperties, pointwise_options, real, register
+from ._kernels import PolygonSet, arc_scale, closest_on_segment, normalized, pointwise, snap_to_vertex
 
 DEFAULT_PLANARITY_TOL = 1e-6
 
@@ -101,45 +86,6 @@ def check_faces(vertices: np.ndarray, faces: np.ndarray, planarity_tol: float | 
             )
 
 
-class PolygonSet:
-    """Point-independent data of a polygon cage, structure-of-arrays over ``(f, k)`` slots.
-
-    Slot ``i`` of face ``f`` holds vertex ``faces[f, i]``; padded slots repeat the face's first
-    vertex (their edges are degenerate and contribute nothing) and are masked out.
-    """
-
-    def __init__(self, vertices: Float[Array, "c 3"], faces: Int[Array, "f k"]):
-        f, k = faces.shape
-        self.vertices = vertices
-        self.valid = faces >= 0
-        count = jnp.sum(self.valid, axis=1)
-        slot = jnp.arange(k)[None, :]
-        first = faces[:, :1]
-        cur = jnp.where(self.valid, faces, first)
-        nxt_slot = jnp.where(slot + 1 < count[:, None], slot + 1, 0)
-        self.prev_slot = jnp.where(slot == 0, count[:, None] - 1, slot - 1).astype(jnp.int32)
-        nxt = jnp.take_along_axis(cur, nxt_slot, axis=1)
-        nxt = jnp.where(self.valid, nxt, first)
-        self.cur_index = cur
-        self.next_index = nxt
-        self.cur = soa(vertices[cur])
-        self.next = soa(vertices[nxt])
-        # Newell area vector (twice the area times the unit normal of a planar polygon)
-        area_vec = vcross(self.cur, self.next)
-        area_vec = tuple(jnp.sum(a, axis=1) for a in area_vec)
-        length = safe_sqrt(vdot(area_vec, area_vec))
-        length = jnp.where(length > 0, length, 1.0)
-        self.normal = tuple(a / length for a in area_vec)  # (f,)
-        edge = vsub(self.next, self.cur)
-        self.edge_len_sq = vdot(edge, edge)
-        mask = self.valid.astype(vertices.dtype)
-        c = vertices.shape[0]
-        # dense slot -> vertex incidence (zero rows for padded slots)
-        self.incidence = jax.nn.one_hot(cur.reshape(-1), c, dtype=vertices.dtype) * mask.reshape(-1, 1)
-        self.next_incidence = jax.nn.one_hot(nxt.reshape(-1), c, dtype=vertices.dtype) * mask.reshape(-1, 1)
-        self.diag = bbox_diagonal(vertices)
-
-
 def _tan_half(axis, a, b):
     """``tan(alpha / 2)`` for the signed angle ``alpha`` from ``a`` to ``b`` about ``axis`` (all
     three orthogonal to ``axis``): ``axis . (a x b) / (|a||b| + a . b)``."""
@@ -148,15 +94,13 @@ def _tan_half(axis, a, b):
     return safe_div(vdot(axis, vcross(a, b)), na * nb + vdot(a, b)), na
 
 
-def _sbc_point(x, polys: PolygonSet, rel_eps: float, plane_eps: float):
+def _sbc_point(x, polys: PolygonSet, tol):
     c = polys.vertices.shape[0]
     e = vsub(polys.cur, x)  # (f, k)
     e_next = vsub(polys.next, x)
     d = safe_sqrt(vdot(e, e))
     cross = vcross(e, e_next)
-    norm_cross = safe_sqrt(vdot(cross, cross))
-    theta = angle_from_sin_cos(norm_cross, vdot(e, e_next))
-    scale = safe_div(0.5 * theta, norm_cross)
+    scale, _, _ = arc_scale(cross, vdot(e, e_next))
     mean = tuple(jnp.sum(scale * cr, axis=1) for cr in cross)  # face mean vectors, (f,)
     mean_len = safe_sqrt(vdot(mean, mean))
     axis = tuple(safe_div(m, mean_len) for m in mean)
@@ -172,20 +116,17 @@ def _sbc_point(x, polys: PolygonSet, rel_eps: float, plane_eps: float):
     # x close to the plane of a face: snap (inside) or drop (outside, O(height/distance) term)
     height = -vdot(polys.normal, tuple(comp[:, 0] for comp in e))
     # distance to each edge segment (padded slots: distance to the first vertex)
-    s = jnp.clip(safe_div(-vdot(e, vsub(polys.next, polys.cur)), polys.edge_len_sq), 0.0, 1.0)
-    closest = tuple(ei + s * (en - ei) for ei, en in zip(e, e_next, strict=True))
+    closest, s = closest_on_segment(e, vsub(e_next, e), polys.edge_len_sq)
     seg_dist = safe_sqrt(vdot(closest, closest))
     boundary_dist = jnp.min(jnp.where(polys.valid, seg_dist, jnp.inf), axis=1)
-    in_plane = jnp.abs(height) <= rel_eps * polys.diag
+    in_plane = jnp.abs(height) <= tol.rel * polys.diag
     inside = mean_len > 0.5 * np.pi  # in the plane, the mean vector is pi n inside, 0 outside
     on_face = in_plane & inside
-    skip = (~inside) & (jnp.abs(height) <= plane_eps * boundary_dist)
+    skip = (~inside) & (jnp.abs(height) <= tol.plane * boundary_dist)
     special = on_face | skip
     factor = jnp.where(special, 0.0, safe_div(mean_len, jnp.where(special, 1.0, denom)))
     contrib = ratio * factor[:, None]
-    w = contrib.reshape(-1) @ polys.incidence
-    total = jnp.sum(w)
-    weights = w / jnp.where(total == 0, 1.0, total)
+    weights = normalized(contrib.reshape(-1) @ polys.incidence)
 
     # on a face: the 2D mean value coordinates of the polygon (the limit of SBC there)
     face = jnp.argmax(on_face)
@@ -197,21 +138,22 @@ def _sbc_point(x, polys: PolygonSet, rel_eps: float, plane_eps: float):
     tan2d_prev = tan2d[polys.prev_slot[face]]
     w2d = jnp.where(polys.valid[face], safe_div(tan2d_prev + tan2d, d_f), 0.0)
     w2d = w2d @ polys.incidence.reshape(polys.valid.shape + (c,))[face]
-    w2d = w2d / jnp.where(jnp.sum(w2d) == 0, 1.0, jnp.sum(w2d))
+    w2d = normalized(w2d)
     weights = jnp.where(jnp.any(on_face), w2d, weights)
 
     # on an edge: linear interpolation of its end points
-    tol = rel_eps * polys.diag
-    on_edge = polys.valid & (seg_dist <= tol)
+    on_edge = polys.valid & (seg_dist <= tol.rel * polys.diag)
     slot = jnp.argmax(on_edge.reshape(-1))
     s_e = s.reshape(-1)[slot]
     w_edge = (1.0 - s_e) * polys.incidence[slot] + s_e * polys.next_incidence[slot]
     weights = jnp.where(jnp.any(on_edge), w_edge, weights)
 
-    dist_sq = jnp.sum((polys.vertices - x[None, :]) ** 2, axis=1)
-    nearest = jnp.argmin(dist_sq)
-    at_vertex = dist_sq[nearest] <= tol**2
-    return jnp.where(at_vertex, jax.nn.one_hot(nearest, c, dtype=weights.dtype), weights)
+    return snap_to_vertex(x, weights, polys.vertices, tol.rel * polys.diag)[0]
+
+
+def _prepare(vertices, faces, tol):
+    polys = PolygonSet(vertices, jnp.asarray(faces, dtype=jnp.int32))
+    return polys, polys.valid.size
 
 
 def sbc(
@@ -251,23 +193,7 @@ def sbc(
     faces = pad_faces(faces)
     if not isinstance(faces, jax.core.Tracer) and not isinstance(cage_vertices, jax.core.Tracer):
         check_faces(np.asarray(cage_vertices, dtype=np.float64), np.asarray(faces), planarity_tol)
-    return _sbc(points, cage_vertices, faces, eps=static_float(eps), batch_size=static_int(batch_size))
-
-
-@functools.partial(jax.jit, static_argnames=("eps", "batch_size"))
-def _sbc(points, cage_vertices, faces, *, eps: float | None, batch_size: int | None):
-    points = jnp.asarray(points)
-    cage_vertices = jnp.asarray(cage_vertices)
-    dtype = floating_dtype(points, cage_vertices)
-    points = points.astype(dtype)
-    polys = PolygonSet(cage_vertices.astype(dtype), jnp.asarray(faces, dtype=jnp.int32))
-    rel_eps = default_rel_eps(dtype) if eps is None else float(eps)
-    plane_eps = plane_rel_eps(dtype)
-
-    def kernel(x):
-        return _sbc_point(x, polys, rel_eps, plane_eps)
-
-    return map_points(kernel, points, batch_size=batch_size, work_per_point=polys.valid.size)
+    return pointwise(_sbc_point, _prepare, points, cage_vertices, faces, eps=eps, batch_size=batch_size)
 
 
 def cage_polygons(cage) -> Array:
@@ -278,35 +204,14 @@ def cage_polygons(cage) -> Array:
     return jnp.concatenate([tris, cage.quads], axis=0)
 
 
-def _compute(points, cage, *, eps=None, planarity_tol=DEFAULT_PLANARITY_TOL, batch_size=None):
-    faces = cage_polygons(cage)
-    return {
-        "weights": sbc(points, cage.vertices, faces, eps=eps, planarity_tol=planarity_tol,
-                       batch_size=batch_size)  # fmt: skip
-    }
-
-
 def _validate(points, cage, *, planarity_tol=DEFAULT_PLANARITY_TOL, **_):
     check_faces(np.asarray(cage.vertices, dtype=np.float64), np.asarray(cage_polygons(cage)), planarity_tol)
 
 
-register(
-    Method(
-        name="sbc",
-        summary="Mean value coordinates for planar polygon faces (spherical barycentric coordinates)",
-        reference="Langer, Belyaev, Seidel 2006",
-        properties=MethodProperties(
-            lagrange=True,
-            linear_precision=True,
-            positive=False,
-            pointwise=True,
-            closed_form=True,
-            faces="polygons",
-            exterior=True,
-            smoothness="C-inf",
-        ),
-        compute=_compute,
-        options={"eps": EPS, "planarity_tol": real(DEFAULT_PLANARITY_TOL, 0.0, open_low=True), "batch_size": BATCH_SIZE},
-        validate=_validate,
-    )
-)
+register(Method.of(
+    sbc, "sbc", "Mean value coordinates for planar polygon faces (spherical barycentric coordinates)",
+    "Langer, Belyaev, Seidel 2006",
+    MethodProperties.of("lagrange linear_precision pointwise closed_form exterior", "polygons", "C-inf"),
+    faces=lambda cage: (cage_polygons(cage),), validate=_validate,
+    options=pointwise_options(planarity_tol=real(DEFAULT_PLANARITY_TOL, 0.0, open_low=True)),
+))  # fmt: skip

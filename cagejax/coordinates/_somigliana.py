@@ -34,18 +34,10 @@ from .._numerics import (
     vdot,
     vsub,
 )
-from .._registry import BATCH_SIZE, EPS, Method, MethodProperties, choice, real, register
-from ._green import (
-    cage_contact,
-    contact_hats,
-    edge_q,
-    face_set,
-    green_face_terms,
-    lipman_stretch,
-    map_points_whole_batches,
-    snap_offsets,
-    unit_normals,
-)
+from .._registry import Method, MethodProperties, choice, pointwise_options, real, register
+from ._green import cage_contact, contact_hats, edge_q, green_face_terms, lipman_stretch, snap_offsets, unit_normals
+from ._kernels import map_points_whole_batches
+from ._kernels import triangle_set as face_set
 
 _FOUR_PI = 4.0 * np.pi
 
@@ -552,27 +544,11 @@ def _pose(binding, deformed_vertices):
     )  # fmt: skip
 
 
-register(
-    Method(
-        name="somigliana",
-        summary="Somigliana coordinates: 3x3 vertex and face blocks from elasticity, corotational posing",
-        reference="Chen, de Goes, Desbrun 2023; closed form of Thiery, Michel, Chen 2024 (Eq. 49)",
-        properties=MethodProperties(
-            lagrange=False,
-            linear_precision=True,
-            positive=False,
-            pointwise=True,
-            closed_form=True,
-            faces="triangles",
-            exterior=False,
-            smoothness="C-inf",
-            normal_control=True,
-        ),
-        compute=_compute,
-        pose=_pose,
-        options={
-            "nu": real(0.3, 0.0, 0.5, open_high=True), "variant": choice("global", ("global", "local")),
-            "blend": real(1.0, 0.0, 1.0), "bulging": real(0.0, 0.0), "eps": EPS, "batch_size": BATCH_SIZE,
-        },  # fmt: skip
-    )
-)
+register(Method(
+    name="somigliana", summary="Somigliana coordinates: 3x3 vertex and face blocks from elasticity, corotational posing",
+    reference="Chen, de Goes, Desbrun 2023; closed form of Thiery, Michel, Chen 2024 (Eq. 49)",
+    properties=MethodProperties.of("linear_precision pointwise closed_form normal_control", "triangles", "C-inf"),
+    compute=_compute, pose=_pose, options=pointwise_options(
+        nu=real(0.3, 0.0, 0.5, open_high=True), variant=choice("global", ("global", "local")),
+        blend=real(1.0, 0.0, 1.0), bulging=real(0.0, 0.0)),
+))  # fmt: skip
