@@ -110,7 +110,8 @@ def _cmd_bind(args) -> int:
 
 def _load_deformed(path, rest):
     from . import CageError
-    from ._io import _read_polygons, _split_faces
+    from ._io import _split_faces
+    from ._io import read_polygons as _read_polygons
 
     vertices, faces = _read_polygons(path)
     if vertices.shape != tuple(rest.vertices.shape):

@@ -174,7 +174,9 @@ def _parse_off(text: str, path) -> tuple[np.ndarray, list[list[int]]]:
     return vertices.reshape(-1, 3), faces
 
 
-def _read_polygons(path) -> tuple[np.ndarray, list[list[int]]]:
+def read_polygons(path) -> tuple[np.ndarray, list[list[int]]]:
+    """Vertices ``(c, 3)`` and polygon faces (lists of vertex indices) of a mesh file (OBJ and OFF
+    parsed here, other formats through trimesh)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such mesh file: {path}")
@@ -234,7 +236,7 @@ def _split_faces(faces: list[list[int]], path, *, keep_quads: bool):
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read a mesh (OBJ, OFF natively; PLY, STL, GLB, ... through trimesh), keeping the vertex
     order of the file. Returns a `Mesh` with `.vertices (n, 3)` and triangle `.faces (f, 3)`."""
-    vertices, faces = _read_polygons(path)
+    vertices, faces = read_polygons(path)
     tris, quads = _split_faces(faces, path, keep_quads=True)
     all_tris = np.concatenate([tris, quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]).astype(np.int64)
     return Mesh(vertices=vertices, faces=all_tris, quads=quads)
@@ -246,7 +248,7 @@ def load_cage(path: str | os.PathLike, *, fix_orientation: bool = False, triangu
     `fix_orientation=True` makes the faces consistently outward-oriented first; otherwise an
     inconsistent or inward orientation raises `CageError`.
     """
-    vertices, faces = _read_polygons(path)
+    vertices, faces = read_polygons(path)
     tris, quads = _split_faces(faces, path, keep_quads=not triangulate)
     if fix_orientation:
         tris, quads = orient_faces(vertices, tris, quads)

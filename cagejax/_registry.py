@@ -119,15 +119,9 @@ class Option:
             if lowered not in _TRUE + _FALSE:
                 self._fail(name, text, method, " (write true/false, yes/no, on/off or 1/0)")
             return lowered in _TRUE
-        if t is int:
+        if t in (int, float):
             try:
-                value = int(text.strip())
-            except ValueError:
-                self._fail(name, text, method)
-            return self.convert(name, value, method)
-        if t is float:
-            try:
-                value = float(text.strip())
+                value = t(text.strip())
             except ValueError:
                 self._fail(name, text, method)
             return self.convert(name, value, method)

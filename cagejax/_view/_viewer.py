@@ -512,7 +512,7 @@ class Viewer:
 
     def load_cage(self, path) -> None:
         """Load a deformed cage (same vertex count and order as the rest cage) as one edit."""
-        from .._io import _read_polygons
+        from .._io import read_polygons as _read_polygons
 
         vertices, _ = _read_polygons(self._path(path))
         if vertices.shape != (self._edits.n, 3):

@@ -28,6 +28,7 @@ from ._kernels import (
     closest_on_segment,
     on_cage_mask,
     pointwise,
+    pose_inputs,
     signed_solid_angle_fraction,
     triangle_distance_sq,
     triangle_set,
@@ -266,14 +267,10 @@ def green_deform(
 ) -> Float[Array, "n 3"]:
     """``x' = sum_i phi_i v'_i + sum_j psi_j s_j n'_j`` (Lipman et al. 2008, Eq. 8, with the
     stretch factors ``s_j`` of its Sec. 4.1 and the deformed unit normals ``n'_j``)."""
-    phi, psi = jnp.asarray(phi), jnp.asarray(psi)
-    deformed = jnp.asarray(deformed_vertices)
-    dtype = jnp.result_type(phi.dtype, deformed.dtype)
-    rest = jnp.asarray(rest_vertices).astype(dtype)
-    deformed = deformed.astype(dtype)
+    (phi, psi), rest, deformed = pose_inputs((phi, psi), rest_vertices, deformed_vertices)
     triangles = jnp.asarray(triangles, dtype=jnp.int32)
     scaled = lipman_stretch(rest, deformed, triangles)[:, None] * unit_normals(deformed, triangles)
-    return phi.astype(dtype) @ deformed + psi.astype(dtype) @ scaled
+    return phi @ deformed + psi @ scaled
 
 
 def _pose(binding, deformed_vertices):

@@ -68,7 +68,9 @@ def pointwise(
                       options=tuple(sorted(options.items())))  # fmt: skip
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1), static_argnames=("eps", "batch_size", "whole_batches", "options"))
+@functools.partial(
+    jax.jit, static_argnums=(0, 1), static_argnames=("eps", "batch_size", "whole_batches", "options")
+)
 def _pointwise(point, prepare, points, vertices, faces, *, eps, batch_size, whole_batches, options):
     points, vertices = promote(points, vertices)
     tol = tolerances(points.dtype, eps)
@@ -98,6 +100,15 @@ def map_points_whole_batches(kernel, points, *, batch_size, work_per_point):
         points = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))])
     out = map_points(kernel, points, batch_size=size, work_per_point=work_per_point)
     return jax.tree_util.tree_map(lambda a: a[:n], out) if pad else out
+
+
+def pose_inputs(coordinates: tuple, rest: ArrayLike, deformed: ArrayLike) -> tuple[tuple, Array, Array]:
+    """Coordinate arrays and rest / deformed cage vertices in the dtype of the first coordinate
+    array and the deformed vertices (for posing)."""
+    coordinates = tuple(jnp.asarray(a) for a in coordinates)
+    deformed = jnp.asarray(deformed)
+    dtype = jnp.result_type(coordinates[0].dtype, deformed.dtype)
+    return tuple(a.astype(dtype) for a in coordinates), jnp.asarray(rest).astype(dtype), deformed.astype(dtype)
 
 
 def normalized(w: Array) -> Array:
