@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from functools import cached_property
 from typing import Any, NamedTuple
 
 import jax
@@ -142,11 +141,7 @@ class TriangleSet:
         self.edge_len = tuple(jnp.where(ll > 0, ll, 1.0) for ll in length)
         # n x d_v: in-plane outward edge normal times the edge length
         self.n_cross_edge = tuple(vcross(self.normal, d) for d in self.edge)
-        self.vertices = self.triangles = self.diag = None
-
-    @cached_property
-    def incidence(self) -> Float[Array, "3t c"]:
-        return jax.nn.one_hot(self.triangles.T.reshape(-1), self.vertices.shape[0], dtype=self.vertices.dtype)
+        self.vertices = self.triangles = self.diag = self.incidence = None
 
 
 def triangle_set(vertices: Float[Array, "c 3"], triangles: Int[Array, "t 3"]) -> TriangleSet:
@@ -154,12 +149,14 @@ def triangle_set(vertices: Float[Array, "c 3"], triangles: Int[Array, "t 3"]) ->
     corners = vertices[triangles]
     tris = TriangleSet(*(soa(corners[:, k]) for k in range(3)))
     tris.vertices, tris.triangles, tris.diag = vertices, triangles, bbox_diagonal(vertices)
+    tris.incidence = jax.nn.one_hot(triangles.T.reshape(-1), vertices.shape[0], dtype=vertices.dtype)
     return tris
 
 
 class FaceGroup:
     """Faces of one arity ``k`` (``(f, k)`` indices) in SoA layout: ``corners`` (``k`` tuples of
-    ``(f,)``), edges ``p_{j+1} - p_j``, the vector area's norm ``area`` and unit ``normal``."""
+    ``(f,)``), edges ``p_{j+1} - p_j``, the vector area's norm ``area`` and unit ``normal``, the
+    corner-major ``incidence`` ``(k f, c)`` and the face-vertex ``face_incidence`` ``(f, c)``."""
 
     def __init__(self, vertices: Float[Array, "c 3"], faces: Int[Array, "f k"]):
         self.vertices = vertices
@@ -178,16 +175,10 @@ class FaceGroup:
         self.area = jnp.where(area > 0, area, 1.0)  # degenerate faces are rejected upstream
         self.normal = tuple(a / self.area for a in area_vec)
 
-    @cached_property
-    def incidence(self) -> Float[Array, "kf c"]:
-        """Corner-major incidence: row ``j f + i`` maps corner ``j`` of face ``i`` to its vertex."""
-        return jax.nn.one_hot(self.faces.T.reshape(-1), self.vertices.shape[0], dtype=self.vertices.dtype)
-
-    @cached_property
-    def face_incidence(self) -> Float[Array, "f c"]:
-        """``(f, c)``: 1 where vertex ``i`` is a corner of face ``f``."""
-        c, dtype = self.vertices.shape[0], self.vertices.dtype
-        return sum(jax.nn.one_hot(self.faces[:, j], c, dtype=dtype) for j in range(self.k))
+        c, dtype = vertices.shape[0], vertices.dtype
+        # corner-major: row j f + i maps corner j of face i to its vertex; and (f, c) face-vertex
+        self.incidence = jax.nn.one_hot(faces.T.reshape(-1), c, dtype=dtype)
+        self.face_incidence = sum(jax.nn.one_hot(faces[:, j], c, dtype=dtype) for j in range(k))
 
 
 class PolygonSet:
