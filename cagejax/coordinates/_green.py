@@ -192,7 +192,7 @@ def _green_point(x, data, tol):
 
 
 def _prepare(vertices, triangles, tol, *, exterior: bool):
-    faces = triangle_set(vertices, jnp.asarray(triangles, dtype=jnp.int32))
+    faces = triangle_set(vertices, triangles)
     return (faces, exterior), 4 * faces.triangles.shape[0]
 
 

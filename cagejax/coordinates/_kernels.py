@@ -144,8 +144,9 @@ class TriangleSet:
         self.vertices = self.triangles = self.diag = self.incidence = None
 
 
-def triangle_set(vertices: Float[Array, "c 3"], triangles: Int[Array, "t 3"]) -> TriangleSet:
+def triangle_set(vertices: Float[Array, "c 3"], triangles: Int[ArrayLike, "t 3"]) -> TriangleSet:
     """`TriangleSet` of a triangle cage."""
+    triangles = jnp.asarray(triangles, dtype=jnp.int32)
     corners = vertices[triangles]
     tris = TriangleSet(*(soa(corners[:, k]) for k in range(3)))
     tris.vertices, tris.triangles, tris.diag = vertices, triangles, bbox_diagonal(vertices)

@@ -292,7 +292,7 @@ def mlc(
     differentiation.
     """
     points, vertices = promote(points, cage_vertices)
-    tris = triangle_set(vertices, jnp.asarray(triangles, dtype=jnp.int32))
+    tris = triangle_set(vertices, triangles)
     config = NewtonConfig() if config is None else config
     tol = tolerances(vertices.dtype, eps)
     outside_tol = default_outside_tol(vertices.dtype) if outside_tol is None else float(outside_tol)

@@ -112,7 +112,7 @@ def _mvc_point(x, tris: TriangleSet, tol):
 
 
 def _prepare(vertices, triangles, tol):
-    tris = triangle_set(vertices, jnp.asarray(triangles, dtype=jnp.int32))
+    tris = triangle_set(vertices, triangles)
     return tris, tris.triangles.shape[0]
 
 

@@ -144,7 +144,7 @@ def _pmvc_point(x, data, tol):
 
 
 def _prepare(vertices, triangles, tol, *, n_directions: int):
-    tris = triangle_set(vertices, jnp.asarray(triangles, dtype=jnp.int32))
+    tris = triangle_set(vertices, triangles)
     dtype = vertices.dtype
     dirs, omega = cube_map_directions(_resolution(n_directions))
     t = tris.triangles.shape[0]
