@@ -40,6 +40,7 @@ def promote(points: ArrayLike, vertices: ArrayLike) -> tuple[Array, Array]:
 
 
 def tolerances(dtype, eps: float | None) -> Tolerances:
+    """The `Tolerances` of ``dtype`` with the snapping tolerance ``eps`` (none: the default)."""
     return Tolerances(default_rel_eps(dtype) if eps is None else float(eps), plane_rel_eps(dtype))
 
 
