@@ -14,6 +14,7 @@ from cagejax.coordinates._green import lipman_stretch, unit_normals
 from cagejax.coordinates._kernels import triangle_set as face_set
 from cagejax.coordinates._somigliana import (
     _areas,
+    _deform_rows,
     _face_frames,
     _gradients,
     _hessians,
@@ -243,6 +244,15 @@ def test_pose_gradients(l_prism, l_coords):
     # the identity pose has repeated singular values in the registration: still finite
     grad = jax.grad(lambda d: somigliana_deform(t_vertex, k_face, v, d, t, nu=NU).sum())(v)
     assert np.all(np.isfinite(grad))
+    # a global binding's pose, which reads sum_f K_f n_f only
+    t_rows = np.moveaxis(t_vertex[:2], 1, 2)
+    kn_sum = np.einsum("ntab,tb->na", k_face[:2], np.asarray(unit_normals(jnp.asarray(v), jnp.asarray(t))))
+
+    def pose(d):
+        return _deform_rows(t_rows, None, kn_sum, v, d, t, nu=NU, blend=0.0, bulging=0.0)
+
+    check_grads(pose, (deformed,), order=1, modes=("rev",), atol=1e-5, rtol=1e-5)
+    assert np.all(np.isfinite(jax.grad(lambda d: pose(d).sum())(v)))
 
 
 @pytest.mark.slow
