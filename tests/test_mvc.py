@@ -299,6 +299,7 @@ def test_small_angle_form_matches_mean_vector_form():
         np.testing.assert_allclose(w, ref, rtol=1e-11, atol=1e-11 * np.abs(ref).max())
 
 
+@pytest.mark.slow
 def test_far_points_float32_and_gradients(spot):
     cage = spot[1]
     v, t = np.asarray(cage.vertices), np.asarray(cage.triangles)

@@ -67,6 +67,7 @@ def test_bind_and_float32(l_prism):
     np.testing.assert_allclose(np.asarray(w, np.float64) @ np.asarray(l_prism.vertices), x, atol=1e-5 * 3)
 
 
+@pytest.mark.slow
 def test_gradients(cube):
     """In a convex cage no visibility event occurs: the discretized PMVC is smooth between the
     kinks of the hat functions, and its gradient matches finite differences."""

@@ -378,7 +378,7 @@ def test_mlc_published_coordinates_missing_falls_back_and_flags():
     np.testing.assert_allclose(b.deform(CUBE.vertices), x, atol=1e-10 * CUBE.diagonal())
 
 
-@pytest.mark.parametrize("method", ["mec", "mlc"])
+@pytest.mark.parametrize("method", ["mec", pytest.param("mlc", marks=pytest.mark.slow)])
 def test_just_outside_a_face_behaves_like_on_it(method):
     """Points outside a face by 1e-13 .. 1e-10 diagonals (within `outside_tol`): the coordinates
     of their projection, as the other interpolating methods give to that accuracy."""

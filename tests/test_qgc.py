@@ -97,6 +97,7 @@ def test_similarity_exact_affine_not(tri_quad_cage, points, coords):
     assert np.abs(np.asarray(qgc_deform(phi, psi, psi_q, v, v @ aff.T, t, q)) - points @ aff.T).max() > 1e-2
 
 
+@pytest.mark.slow
 def test_bind_batched_pose_and_gradients(tri_quad_cage, points):
     b = cj.bind(points, tri_quad_cage, method="qgc")
     assert b.extra["psi_quad"].shape == (N_POINTS, tri_quad_cage.quads.shape[0], 4)
@@ -132,6 +133,7 @@ def test_binding_gradients_finite_on_the_cage(tri_quad_cage):
     assert all(np.all(np.isfinite(j)) for j in jax.tree_util.tree_leaves(jac))
 
 
+@pytest.mark.slow
 def test_quad_only_cage_in_batches(points):
     cube = shapes.cube(quads=True)
     v = np.asarray(cube.vertices)

@@ -69,6 +69,7 @@ def test_reproduction_and_partition_non_planar():
     assert np.all(w[:30] > 0)  # this bent box is still convex enough
 
 
+@pytest.mark.slow
 def test_agrees_with_tessellated_mvc_oracle():
     v, q = _bent_box()
     x = np.random.default_rng(1).uniform(-0.6, 0.6, (10, 3))
@@ -88,6 +89,7 @@ def test_equals_mvc_on_triangles(l_prism):
     np.testing.assert_allclose(w, mvc(x, l_prism.vertices, l_prism.triangles), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_lagrange_bilinear_on_patches_and_continuity():
     v, q = _bent_box()
     np.testing.assert_allclose(_qmvc(v, v, None, q), np.eye(len(v)), atol=1e-14)
@@ -127,6 +129,7 @@ def test_planar_quads_in_plane_outside(l_prism):
     np.testing.assert_allclose(w[4], expected, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_mixed_tri_quad_bind():
     v, q = _bent_box()
     tris = np.array([q[0, [0, 1, 2]], q[0, [0, 2, 3]]])

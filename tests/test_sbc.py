@@ -183,6 +183,7 @@ def test_registry_properties():
     assert props.faces == "polygons" and props.lagrange and props.exterior and props.closed_form
 
 
+@pytest.mark.slow
 def test_jitted_gradients_match_finite_differences(l_prism):
     """Regression: XLA:CPU miscompiled the differentiated atan series under jit (MVC and SBC)."""
     x = np.array([[0.3, 0.4, 0.6], [1.5, 0.2, 0.3]])

@@ -297,7 +297,8 @@ def _face_data(cage):
     return faces, g
 
 
-@pytest.mark.parametrize("name", ["cube", pytest.param("spot", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["cube", "spot"])
 def test_closed_form_hessians_match_autodiff(name):
     """The closed-form Hessians equal the forward-mode derivatives of the closed-form gradients
     (which the quadrature test validates), inside and outside the cage."""
@@ -347,7 +348,8 @@ def _position_cage(name):
     return shapes.box(divisions=(2, 2, 2)) if name == "box" else shapes.spot()[1]
 
 
-@pytest.mark.parametrize("name", ["box", pytest.param("spot", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["box", "spot"])
 def test_every_face_edge_vertex_on_and_off_the_cage(name):
     """Face centroids, edge midpoints and vertices, on the cage and 1e-10..1e-4 diag off it on
     either side: inside, sum T = I and the rest pose maps each point to itself (both variants);
@@ -384,6 +386,7 @@ def _with_options(binding, **options):
                       binding.weights, binding.extra)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_binding_layout_and_pose(l_prism, l_coords, tmp_path):
     """A binding stores ``T`` by rows and ``K_f n_f`` by rows, or only their sum for the global
     variant without bulging: its pose equals the full-blocks pose to rounding in every variant;
