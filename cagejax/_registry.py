@@ -390,8 +390,14 @@ def register(method: Method) -> Method:
     return method
 
 
+def _builtin_methods() -> None:
+    """Register the built-in coordinate types (importing `cagejax.coordinates` registers them)."""
+    import cagejax.coordinates  # noqa: F401
+
+
 def get_method(name: str) -> Method:
     """The registered method called `name`; `OptionError` listing the known names otherwise."""
+    _builtin_methods()
     try:
         return _METHODS[name]
     except (KeyError, TypeError):
@@ -401,4 +407,5 @@ def get_method(name: str) -> Method:
 
 def methods() -> Mapping[str, Method]:
     """All registered coordinate types by name (read-only mapping of `Method`)."""
+    _builtin_methods()
     return MappingProxyType(dict(sorted(_METHODS.items())))

@@ -247,6 +247,29 @@ def test_cli_interrupt_prints_one_line_and_exits_130(files, existing):
     assert existing.read_bytes() == b"precious bytes"
 
 
+def test_cli_interrupt_while_jax_imports(files, existing):
+    # `import cagejax.cli` imports no JAX; a SIGINT that lands while the command imports it
+    # (raised here by an import hook, so that the timing cannot vary) is one line and exit 130
+    script = (
+        "import os, signal, sys\n"
+        "import cagejax, cagejax.cli\n"
+        "assert 'jax' not in sys.modules, 'import cagejax imported jax'\n"
+        "class Hook:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'jax':\n"
+        "            os.kill(os.getpid(), signal.SIGINT)\n"
+        "sys.meta_path.insert(0, Hook())\n"
+        f"sys.argv = ['cagejax', 'bind', {str(files / 'spot.obj')!r}, {str(files / 'cage.obj')!r}, '-o', "
+        f"{str(existing)!r}]\n"
+        "sys.exit(cagejax.cli.main())\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"})  # fmt: skip
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip() == "cagejax bind: interrupted"
+    assert existing.read_bytes() == b"precious bytes"
+
+
 @pytest.mark.slow
 def test_cli_sigint_during_work(files, existing):
     # a real SIGINT, sent to the process 3 s into the command (after the imports, so that the

@@ -99,6 +99,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    try:
+        return _run(args, command=argv is None)
+    except KeyboardInterrupt:  # also while JAX is imported, before the work starts
+        print(f"cagejax {args.command}: interrupted", file=sys.stderr)
+        if argv is None:  # a command: leave now, not through a shutdown racing JAX's running threads
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
+        return 130
+
+
+def _run(args, *, command: bool) -> int:
     from jax.errors import JaxRuntimeError
 
     from .._errors import CagejaxError
@@ -106,15 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     # a check failing inside a host callback is reported below in one line: not also logged
     logging.getLogger("jax._src.callback").setLevel(logging.CRITICAL)
     try:
-        _configure_jax(args, command=argv is None)
+        _configure_jax(args, command=command)
         return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print(f"cagejax {args.command}: interrupted", file=sys.stderr)
-        if argv is None:  # a command: leave now, not through a shutdown racing JAX's running threads
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(130)
-        return 130
     except (CagejaxError, OSError) as err:
         print(f"cagejax {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 1
