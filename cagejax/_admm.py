@@ -1,6 +1,6 @@
 """ADMM for weighted total-variation problems on a tet mesh (the LBC solver), in JAX.
 
-The problem (Zhang et al. 2014, Eq. 9; FORMULAS.md §10), for coordinates `Z` of the free
+The problem (Zhang et al. 2014, Eq. 9; docs/formulas.md §10), for coordinates `Z` of the free
 (non-boundary) mesh vertices, one column per control point:
 
     min_Z  sum_{f,c} g_{f,c} ||(G Z + E)_{f,c}||   s.t.  Z = Y M + H  (affine constraints),

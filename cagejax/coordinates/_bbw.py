@@ -2,7 +2,7 @@
 
 Per handle `j`: `min_w 1/2 w^T Q w`, `Q = L M^{-1} L` (cotangent Laplacian `L`, lumped mass `M`
 of a tet mesh of the cage interior), with `w = bc_j` on the cage (hat functions) and at point
-handles (Kronecker), and `0 <= w <= 1` (FORMULAS.md §9). Solved exactly by a primal-dual
+handles (Kronecker), and `0 <= w <= 1` (docs/formulas.md §9). Solved exactly by a primal-dual
 active-set method (`cagejax._qp`), rows normalized afterwards. BBW is not linearly precise, so
 it poses through the LBS form (Eq. 3 of Ströter et al. 2024) with translation-only handles:
 `x' = sum_j w_j (x + c'_j - c_j)`, which reproduces the rest pose exactly.
@@ -61,7 +61,7 @@ def bbw(
     progress: bool | None = False,
     return_embedding: bool = False,
 ):
-    """Bounded biharmonic weights of `points` (Jacobson et al. 2011; FORMULAS.md §9).
+    """Bounded biharmonic weights of `points` (Jacobson et al. 2011; docs/formulas.md §9).
 
     **Arguments:**
 

@@ -8,7 +8,7 @@ angle fraction ``sigma = Omega / (4 pi)`` and signed distance ``h = n . e_0`` (>
     phi_{t,v} = P . J_v / (2 A_t),    psi_t = -sigma h - sum_v C_v (J_v . n)
 
 so that inside the cage ``x = sum_i phi_i v_i + sum_t psi_t n_t`` (Ben-Chen, Weber, Gotsman 2009,
-appendix; FORMULAS.md §5.1). ``R_v - l_v`` is evaluated without cancellation as
+appendix; docs/formulas.md §5.1). ``R_v - l_v`` is evaluated without cancellation as
 ``2 (d_1 d_2 + a . b) / (R_v + l_v)`` with ``d_1 d_2 + a . b = |a x b|^2 / (d_1 d_2 - a . b)``.
 """
 
@@ -208,7 +208,7 @@ def green(
     """Green coordinates of ``points`` with respect to a closed triangle cage.
 
     Lipman, Levin, Cohen-Or 2008, evaluated by the closed form of Urago 2000 / Ben-Chen, Weber,
-    Gotsman 2009 (FORMULAS.md §5.1). Inside the cage ``phi @ V + psi @ N = x`` and rows of
+    Gotsman 2009 (docs/formulas.md §5.1). Inside the cage ``phi @ V + psi @ N = x`` and rows of
     ``phi`` sum to 1 (``N`` the unit outward face normals); deform with `green_deform`.
 
     **Arguments:**

@@ -4,7 +4,7 @@
 libigl's `harmonic` (and CageModeler), the Laplacian is the linear-FEM cotangent stiffness of a
 tet mesh of the cage interior (`cagejax.embedding`), with Dirichlet rows from
 `boundary_conditions`; model points take the barycentric interpolation of the mesh-vertex values
-in the tet containing them (FORMULAS.md §8).
+in the tet containing them (docs/formulas.md §8).
 
 Host-side: meshing, point location and the sparse solve run in NumPy/SciPy; only the weights
 move to the device (`bind(..., devices=...)` places them split over the devices).
@@ -36,7 +36,7 @@ def harmonic(
     outside: str = "error",
     return_embedding: bool = False,
 ):
-    """Harmonic coordinates of `points` (Joshi et al. 2007, FEM variant; FORMULAS.md §8).
+    """Harmonic coordinates of `points` (Joshi et al. 2007, FEM variant; docs/formulas.md §8).
 
     **Arguments:**
 

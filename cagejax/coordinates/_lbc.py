@@ -1,6 +1,6 @@
 """Local barycentric coordinates (Zhang, Deng, Wang, Liu, Hormann, Wang, SIGGRAPH Asia 2014).
 
-On a tet mesh of the cage interior (FORMULAS.md §10), the coordinates minimize a weighted total
+On a tet mesh of the cage interior (docs/formulas.md §10), the coordinates minimize a weighted total
 variation of each coordinate function (Zhang et al. 2014, Eq. 9),
 
     min_Z  sum_c sum_f g_{f,c} vol_f ||grad z_c||_f
@@ -222,7 +222,7 @@ def prepare_lbc(
     box_weight: float | None = None,
     dtype=None,
 ) -> LBCSetup:
-    """Host preprocessing of LBC on a tet mesh of the cage interior (FORMULAS.md §10).
+    """Host preprocessing of LBC on a tet mesh of the cage interior (docs/formulas.md §10).
 
     **Arguments:**
 

@@ -6,7 +6,7 @@ element: the deformed normal term carries the unnormalized corner normals ``N'_k
 
     x' = sum_i phi_i v'_i + sum_t psi_t s_t n'_t + sum_{q,k} psi_{q,k} sigma_{q,k} N'_k
 
-(FORMULAS.md §6). The quad integrals are evaluated by a quadrature chosen per (point, quad) by
+(docs/formulas.md §6). The quad integrals are evaluated by a quadrature chosen per (point, quad) by
 distance, with ``N = q_u x q_v`` and ``r = q(u, v) - x``:
 
 - far quads: a tensor Gauss-Legendre rule of point samples of the smooth integrands
@@ -372,7 +372,7 @@ def qgc(
 ) -> tuple[Float[Array, "n c"], Float[Array, "n t"], Float[Array, "n q 4"]]:
     """Green coordinates of ``points`` for a tri-quad cage (Thiery & Boubekeur 2022).
 
-    Quads by the distance-adapted quadrature described in the module docstring (FORMULAS.md §6),
+    Quads by the distance-adapted quadrature described in the module docstring (docs/formulas.md §6),
     triangles by the Green closed form; identity reproduction and ``sum phi = 1`` are made
     exact inside by a least-norm projection. Deform with `qgc_deform`.
 
@@ -430,7 +430,7 @@ def _qgc(points, cage_vertices, triangles, quads, *, eps: float | None, batch_si
 
 def quad_corner_stretch(rest: Float[Array, "c 3"], deformed: Float[Array, "c 3"], quads, samples: int = 10):
     """Corner stretch ``sigma_{q,k} = sum b_k sigma_L / |N| / sum b_k sigma_a / |N|`` over a
-    ``samples^2`` midpoint grid (FORMULAS.md §6 item 5): ``sigma_L`` is Lipman's conformal
+    ``samples^2`` midpoint grid (docs/formulas.md §6 item 5): ``sigma_L`` is Lipman's conformal
     stretch of the bilinear map, ``sigma_a = |N'| / |N|``. Returns ``(q, 4)``."""
     g = (np.arange(samples) + 0.5) / samples
     u = jnp.asarray(np.repeat(g, samples))[None, :]

@@ -1,9 +1,9 @@
 """Somigliana coordinates (Chen, de Goes, Desbrun 2023) in closed form.
 
-The matrix-valued coordinates are boundary integrals of the Kelvin kernels (FORMULAS.md §7.1),
+The matrix-valued coordinates are boundary integrals of the Kelvin kernels (docs/formulas.md §7.1),
 ``K_t = int_t K dxi`` and ``T_i = sum_{t ni i} int_t Gamma_i T dxi``. They are evaluated in
 closed form through harmonic and biharmonic single-layer potentials of each face (Thiery,
-Michel, Chen 2024, Eq. 49; FORMULAS.md §7.3), with ``mu = 1`` (``T`` does not depend on ``mu``;
+Michel, Chen 2024, Eq. 49; docs/formulas.md §7.3), with ``mu = 1`` (``T`` does not depend on ``mu``;
 ``K`` and the traction scale as ``1/mu`` and ``mu``):
 
     K_t     = psi_t I - H(psibar_t) / (2 (1 - nu))
@@ -199,7 +199,7 @@ def _sc_point(x, faces, g, incidence, diag, rel_eps, nu, layout="blocks"):
     """``(phi, T, K)`` at one point. On the cage (within ``rel_eps * diag``) the limit from inside:
     the singular terms take their exact on-face / on-edge / on-vertex values (`cage_contact`),
     which leaves the double-layer part of ``T`` off by its jump ``(I - C(x)) Gamma_i(x)`` with a
-    free term ``C(x)`` that is a full matrix at edges and corners (FORMULAS.md §7.1). The
+    free term ``C(x)`` that is a full matrix at edges and corners (docs/formulas.md §7.1). The
     interior limit has ``sum_i T_i = I``, so the jump is ``(I - sum_j T_j) Gamma_i(x)``.
 
     `layout="blocks"`: ``T`` as vertex blocks ``(c, 3, 3)`` and ``K`` as face blocks
@@ -251,7 +251,7 @@ def somigliana(
 ) -> tuple[Float[Array, "n c 3 3"], Float[Array, "n t 3 3"]]:
     """Somigliana coordinates of ``points`` for a closed triangle cage (Chen et al. 2023).
 
-    Closed form of Thiery, Michel, Chen 2024, Eq. 49 (FORMULAS.md §7.3), with ``mu = 1``.
+    Closed form of Thiery, Michel, Chen 2024, Eq. 49 (docs/formulas.md §7.3), with ``mu = 1``.
     Inside the cage ``sum_i T_i = I`` and ``sum_i T_i v_i + tau0 sum_t K_t n_t = x`` with
     ``tau0 = 2 (1 + nu) / (1 - 2 nu)`` (the traction of the identity map). Pose with
     `somigliana_deform`.
@@ -301,7 +301,7 @@ def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size, layou
 
 
 # ---------------------------------------------------------------------------------------------
-# posing: boundary tractions and corotation (FORMULAS.md §7.4)
+# posing: boundary tractions and corotation (docs/formulas.md §7.4)
 
 
 def _hat(w):
@@ -401,7 +401,7 @@ def somigliana_deform(
     blend: float = 1.0,
     bulging: float = 0.0,
 ) -> Float[Array, "n 3"]:
-    """Deform with Somigliana coordinates (Chen et al. 2023; FORMULAS.md §7.4).
+    """Deform with Somigliana coordinates (Chen et al. 2023; docs/formulas.md §7.4).
 
     Boundary tractions ``tau_f = 2 (h_f + nu / (1 - 2 nu) (2 s_f + h_f)) R_f n_f`` (``mu = 1``),
     projected to force balance ``sum_f A_f tau_f = 0``.

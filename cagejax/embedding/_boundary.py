@@ -42,7 +42,7 @@ def boundary_conditions(
     """Dirichlet values of the cage's hat functions at the mesh vertices on the cage.
 
     Like `igl::boundary_conditions`, but with tolerances relative to the cage's bounding-box
-    diagonal (`rel_tol * diag`) instead of libigl's absolute plane distance 0.1 (FORMULAS §14.5):
+    diagonal (`rel_tol * diag`) instead of libigl's absolute plane distance 0.1 (docs/formulas.md §14.5):
     a mesh vertex at a cage vertex gets its Kronecker delta; one on a cage triangle its
     barycentric coordinates; one on a quad its bilinear coordinates `(1-u)(1-v), u(1-v), uv,
     (1-u)v` (the quad's own parametrization, not its triangulation).
