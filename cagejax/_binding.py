@@ -365,7 +365,9 @@ def _as_cage(cage) -> Cage:
     raise CageError(f"expected a Cage or a (vertices, triangles[, quads]) tuple, got {type(cage).__name__}")
 
 
-def _json_safe(value):
+def json_safe(value):
+    """An option value as JSON: scalars and flat lists as they are, arrays by a short content hash,
+    anything else by its repr."""
     if value is None or isinstance(value, bool | int | float | str):
         return value
     if isinstance(value, list | tuple) and all(isinstance(v, bool | int | float | str) for v in value):
@@ -480,7 +482,7 @@ def bind(
         raise SolverError(f"method {method!r} produced non-finite coordinates (points {bad[:10].tolist()})")
     return Binding(
         method=method,
-        options=tuple(sorted((k, _json_safe(v)) for k, v in options.items())),
+        options=tuple(sorted((k, json_safe(v)) for k, v in options.items())),
         cage=cage,
         points=jnp.asarray(checked),
         weights=weights,

@@ -169,7 +169,7 @@ def save_folder(binding, folder: str | os.PathLike, chunk_size: int = 2**16) -> 
 def bind_to_folder(method, points, cage, options: dict, folder, *, dtype, chunk_size: int, progress):
     """`bind(..., out=folder)`: bind on the host chunk by chunk into memory-mapped `.npy` files,
     then return the binding mapped from the folder."""
-    from ._binding import _check_points, _hashable, _jitted_compute, _json_safe
+    from ._binding import _check_points, _hashable, _jitted_compute, json_safe
 
     if isinstance(points, jax.core.Tracer) or any(
         isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(cage)
@@ -180,7 +180,7 @@ def bind_to_folder(method, points, cage, options: dict, folder, *, dtype, chunk_
         checked = checked.astype(np.asarray(cage.vertices).dtype)
     if method.validate is not None:
         method.validate(checked, cage, **options)
-    json_options = tuple(sorted((k, _json_safe(v)) for k, v in options.items()))
+    json_options = tuple(sorted((k, json_safe(v)) for k, v in options.items()))
     n = checked.shape[0]
 
     def storage(dt):

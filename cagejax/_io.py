@@ -218,7 +218,9 @@ def read_polygons(path) -> tuple[np.ndarray, list[list[int]]]:
     return vertices, faces
 
 
-def _split_faces(faces: list[list[int]], path, *, keep_quads: bool):
+def split_faces(faces: list[list[int]], path, *, keep_quads: bool):
+    """Polygon faces as triangles `(f, 3)` and quads `(q, 4)`: quads kept when `keep_quads`, larger
+    faces fan-triangulated (with a warning naming `path`)."""
     tris, quads, n_large = [], [], 0
     for f in faces:
         if len(f) == 3:
@@ -237,7 +239,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read a mesh (OBJ, OFF natively; PLY, STL, GLB, ... through trimesh), keeping the vertex
     order of the file. Returns a `Mesh` with `.vertices (n, 3)` and triangle `.faces (f, 3)`."""
     vertices, faces = read_polygons(path)
-    tris, quads = _split_faces(faces, path, keep_quads=True)
+    tris, quads = split_faces(faces, path, keep_quads=True)
     all_tris = np.concatenate([tris, quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]).astype(np.int64)
     return Mesh(vertices=vertices, faces=all_tris, quads=quads)
 
@@ -249,7 +251,7 @@ def load_cage(path: str | os.PathLike, *, fix_orientation: bool = False, triangu
     inconsistent or inward orientation raises `CageError`.
     """
     vertices, faces = read_polygons(path)
-    tris, quads = _split_faces(faces, path, keep_quads=not triangulate)
+    tris, quads = split_faces(faces, path, keep_quads=not triangulate)
     if fix_orientation:
         tris, quads = orient_faces(vertices, tris, quads)
     try:

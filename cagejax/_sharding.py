@@ -277,7 +277,7 @@ def _check_global_points(points: jax.Array) -> jax.Array:
 
 def bind_sharded(method, points, cage, options: dict, *, dtype, chunk_size: int, progress, devices):
     """`bind(..., devices=devices)`: see the module docstring."""
-    from ._binding import Binding, _check_points, _json_safe
+    from ._binding import Binding, _check_points, json_safe
 
     if isinstance(points, jax.core.Tracer) or any(
         isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(cage)
@@ -311,7 +311,7 @@ def bind_sharded(method, points, cage, options: dict, *, dtype, chunk_size: int,
         raise SolverError(f"method {method.name!r} produced non-finite coordinates")
     return Binding(
         method=method.name,
-        options=tuple(sorted((k, _json_safe(v)) for k, v in options.items())),
+        options=tuple(sorted((k, json_safe(v)) for k, v in options.items())),
         cage=jax.device_put(cage, replicated(mesh)),
         points=placed,
         weights=weights,

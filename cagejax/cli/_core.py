@@ -110,7 +110,7 @@ def _cmd_bind(args) -> int:
 
 def _load_deformed(path, rest):
     from .. import CageError
-    from .._io import _split_faces
+    from .._io import split_faces
     from .._io import read_polygons as _read_polygons
 
     vertices, faces = _read_polygons(path)
@@ -118,7 +118,7 @@ def _load_deformed(path, rest):
         raise CageError(
             f"{path}: deformed cage has {vertices.shape[0]} vertices, the rest cage has {rest.n_vertices}"
         )
-    tris, quads = _split_faces(faces, path, keep_quads=True)
+    tris, quads = split_faces(faces, path, keep_quads=True)
     same = (
         tris.shape == tuple(rest.triangles.shape)
         and quads.shape == tuple(rest.quads.shape)
@@ -139,11 +139,11 @@ def _check_against_binding(args, binding) -> None:
             f"--method {args.method} contradicts the binding {args.binding}, made with {binding.method} "
             "(leave out --method, or bind again)"
         )
-    from .._binding import _json_safe
+    from .._binding import json_safe
 
-    stored = {k: _json_safe(v) for k, v in binding.options_dict.items()}
+    stored = {k: json_safe(v) for k, v in binding.options_dict.items()}
     for key, value in parse_method_options(binding.method, args.option).items():
-        if stored.get(key) != _json_safe(value):
+        if stored.get(key) != json_safe(value):
             raise BindingError(
                 f"-O {key}={value} contradicts the binding {args.binding}, made with "
                 f"{key}={stored.get(key)!r} (leave out -O, or bind again)"
