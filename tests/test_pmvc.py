@@ -99,3 +99,14 @@ def test_refuses_points_outside_the_cage(cube, l_prism):
     # bind checks on the host before the jitted compute; in the L's notch is outside
     with pytest.raises(PointsOutsideCageError, match="points 0"):
         cj.bind(np.array([[1.5, 1.5, 0.5], [0.5, 0.5, 0.5]]), l_prism, method="pmvc", n_directions=96)
+
+
+def test_exterior_points_under_jit_are_not_flagged(cube):
+    """What the docstring promises under an outer jit, where the host check cannot run."""
+    v, t = np.asarray(cube.vertices), np.asarray(cube.triangles)
+    x = np.array([[0.1, 0.2, -0.1], [3.0, 0.2, 0.1], [1.5, 1.5, 1.5], [0.0, 0.0, 30.0]])
+    w = np.asarray(jax.jit(lambda p: pmvc(p, v, t, n_directions=N_DIR))(x))
+    assert np.all(np.isfinite(w)) and np.all(w >= 0)
+    np.testing.assert_allclose(w.sum(axis=1), [1.0, 1.0, 1.0, 0.0], atol=1e-12)
+    residual = np.linalg.norm(w @ v - x, axis=1) / np.linalg.norm(v.max(0) - v.min(0))
+    assert residual[0] < 1e-12 and np.all(residual[1:] > 0.1)

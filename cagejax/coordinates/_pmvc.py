@@ -177,8 +177,11 @@ def pmvc(
     **Arguments:**
 
     - `points`: `(n, 3)` query points inside the cage or on it. Points outside raise
-      `OutsideCageError` naming them (checked on the host when the inputs are concrete;
-      under an outer `jax.jit` the check cannot run and exterior points get all-zero weights).
+      `OutsideCageError` naming them, checked on the host when the inputs are concrete (here and
+      in `cagejax.bind`). Under an outer `jax.jit` the check cannot run and nothing flags them:
+      an exterior point gets non-negative weights summing to 1 from the faces its rays hit,
+      which do not reproduce it (all zero when no ray hits the cage, e.g. far away). Check
+      concrete points first, or test the residual `|w @ V - x|` (round-off inside).
     - `cage_vertices`: `(c, 3)` cage vertex positions.
     - `triangles`: `(t, 3)` outward triangles.
     - `n_directions`: the accuracy/speed knob: rounded to a cube map with `6 r^2` directions,
