@@ -384,8 +384,10 @@ def qgc(
     - `eps`: on-cage tolerance relative to the cage's bounding-box diagonal.
     - `batch_size`: points evaluated at once; memory is `O(batch_size * (t + 64 q))`.
 
-    **Returns:** `(phi (n, c), psi (n, t), psi_quad (n, q, 4))`. Compiled on first call (jitted,
-    options static).
+    **Returns:** `(phi (n, c), psi (n, t), psi_quad (n, q, 4))`. Piecewise smooth in the points,
+    not C-inf: the rule of a quad changes where the nearest-quad ranking does (small jumps, not seen
+    above 1e-5 along a sampled segment of a 54-quad box) and the nearest patch point is clamped to
+    the parameter square. Compiled on first call (jitted, options static).
     """
     return _qgc(points, cage_vertices, triangles, quads, eps=static_float(eps),
                 batch_size=static_int(batch_size))  # fmt: skip
@@ -488,6 +490,6 @@ def _pose(binding, deformed_vertices):
 register(Method.of(
     qgc, "qgc", "Green coordinates for tri-quad cages: per-corner quad terms, exact identity reproduction",
     "Thiery & Boubekeur 2022 (QGC); global projection of Xiao & Chen 2025",
-    MethodProperties.of("linear_precision pointwise normal_control", "tri-quad", "C-inf"),
+    MethodProperties.of("linear_precision pointwise normal_control", "tri-quad", "piecewise C-inf"),
     outputs=("weights", "psi", "psi_quad"), pose=_pose, options=pointwise_options(),
 ))  # fmt: skip
