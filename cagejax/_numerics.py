@@ -136,6 +136,14 @@ def vdot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def adjugate3(m: Float[Array, "... 3 3"]) -> tuple[Float[Array, "... 3 3"], Float[Array, "..."]]:
+    """Adjugate and determinant of a stack of 3x3 matrices: column ``i`` of ``adj(m)`` is
+    ``m_{i+1} x m_{i+2}`` (rows), so ``m adj(m) = det(m) I``. Elementwise, so it vectorizes (a
+    batched LAPACK solve of 3x3 systems does not)."""
+    cols = [jnp.cross(m[..., (i + 1) % 3, :], m[..., (i + 2) % 3, :]) for i in range(3)]
+    return jnp.stack(cols, axis=-1), jnp.sum(m[..., 0, :] * cols[0], axis=-1)
+
+
 def safe_sqrt(sq: Array) -> Array:
     """``sqrt`` of a non-negative array with zero (not infinite) derivative at 0."""
     positive = sq > 0

@@ -12,15 +12,15 @@ from cagejax._numerics import safe_sqrt, vcross
 from cagejax.coordinates import somigliana, somigliana_deform
 from cagejax.coordinates._green import lipman_stretch, unit_normals
 from cagejax.coordinates._kernels import triangle_set as face_set
+from cagejax.coordinates._rotations import similarity_registration
 from cagejax.coordinates._somigliana import (
     _areas,
     _deform_rows,
+    _face_derivatives,
     _face_frames,
-    _gradients,
-    _hessians,
+    _hessian_entries,
     _swept_volumes,
     check_nu,
-    similarity_registration,
 )
 
 # FORMULAS.md §13 (cube [-1, 1]^3, x = (0.2, -0.1, 0.4), nu = 0.3, mu = 1)
@@ -30,6 +30,20 @@ K0_REF = [[0.107359898609, 0.004863420893, 0.000363091824], [0.004863420893, 0.0
           [0.000363091824, 0.001810016487, 0.078432662109]]  # fmt: skip
 NU = 0.3
 N_POINTS = 8  # one compiled shape for the L-prism tests
+
+
+def _gradients(y, faces, g):
+    """Closed-form ``grad psibar_t`` and ``grad psi_t^k`` at ``y``, stacked ``(4, 3, t)``."""
+    grads, _, _ = _face_derivatives(y, faces, g)
+    return jnp.stack([jnp.stack(gr) for gr in grads])
+
+
+def _hessians(y, faces, g):
+    """Closed-form Hessians of ``psibar_t`` and ``psi_t^k`` at ``y``, ``(4, 3, t, 3)`` (the layout
+    of ``jax.jacfwd(_gradients)``)."""
+    _, factors, (_, psi, h) = _face_derivatives(y, faces, g)
+    hess = _hessian_entries(factors, psi, h, faces, g)
+    return jnp.stack([jnp.stack([jnp.stack(row, axis=-1) for row in hm]) for hm in hess])
 
 
 @pytest.fixture(scope="module")

@@ -23,6 +23,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._errors import OptionError
+from .._numerics import adjugate3
 
 
 class NewtonConfig(eqx.Module):
@@ -85,20 +86,12 @@ Certificate = Callable[[Array, Any], Array]
 RUNNING, CONVERGED, STALLED, INFEASIBLE = 0, 1, 2, 3
 
 
-def _adjugate(h):
-    c0 = jnp.cross(h[..., 1, :], h[..., 2, :])
-    c1 = jnp.cross(h[..., 2, :], h[..., 0, :])
-    c2 = jnp.cross(h[..., 0, :], h[..., 1, :])
-    det = jnp.sum(h[..., 0, :] * c0, axis=-1)
-    return jnp.stack([c0, c1, c2], axis=-1), det  # adj(h) (h symmetric: columns = rows)
-
-
 def _newton_direction(h, g, ridge: float):
     """``-h^{-1} g`` for a batch of symmetric positive (semi)definite 3x3 ``h``; ``-g`` where
     ``h`` is singular."""
     trace = h[..., 0, 0] + h[..., 1, 1] + h[..., 2, 2]
     h = h + (ridge * trace)[..., None, None] * jnp.broadcast_to(jnp.eye(3, dtype=h.dtype), h.shape)
-    adj, det = _adjugate(h)
+    adj, det = adjugate3(h)
     ok = det > 0
     d = jnp.einsum("...ij,...j->...i", adj, g) / jnp.where(ok, det, 1.0)[..., None]
     return -jnp.where(ok[..., None], d, g)
@@ -107,7 +100,7 @@ def _newton_direction(h, g, ridge: float):
 def _guarded_inverse(h):
     """``h^{-1}`` for the implicit derivative; zero where ``h`` is singular or non-finite (only at
     points whose solve failed: their weights are replaced anyway)."""
-    adj, det = _adjugate(h)
+    adj, det = adjugate3(h)
     scale = jnp.max(jnp.abs(h), axis=(-2, -1)) ** 3
     ok = jnp.isfinite(det) & (jnp.abs(det) > 1e3 * jnp.finfo(h.dtype).eps * scale)
     inv = adj / jnp.where(ok, det, 1.0)[..., None, None]

@@ -25,6 +25,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._numerics import (
+    adjugate3,
     bbox_diagonal,
     default_rel_eps,
     floating_dtype,
@@ -35,9 +36,18 @@ from .._numerics import (
     vsub,
 )
 from .._registry import Method, MethodProperties, choice, pointwise_options, real, register
-from ._green import cage_contact, contact_hats, edge_q, green_face_terms, lipman_stretch, snap_offsets, unit_normals
+from ._green import (
+    cage_contact,
+    contact_hats,
+    edge_q,
+    green_face_terms,
+    lipman_stretch,
+    snap_offsets,
+    unit_normals,
+)
 from ._kernels import map_points_whole_batches
 from ._kernels import triangle_set as face_set
+from ._rotations import cayley, similarity_registration
 
 _FOUR_PI = 4.0 * np.pi
 
@@ -47,6 +57,11 @@ def check_nu(nu) -> float:
     if not (0.0 <= nu < 0.5) or not np.isfinite(nu):
         raise ValueError(f"Poisson ratio nu must be in [0, 0.5), got {nu}")
     return nu
+
+
+def _check_variant(variant) -> None:
+    if variant not in ("global", "local"):
+        raise ValueError(f"variant must be 'global' or 'local', got {variant!r}")
 
 
 def _inv(x):
@@ -181,20 +196,6 @@ def _hessian_entries(factors, psi, h, faces, g):
     return hess
 
 
-def _gradients(y, faces, g):
-    """Closed-form ``grad psibar_t`` and ``grad psi_t^k`` at ``y``, stacked ``(4, 3, t)``."""
-    grads, _, _ = _face_derivatives(y, faces, g)
-    return jnp.stack([jnp.stack(gr) for gr in grads])
-
-
-def _hessians(y, faces, g):
-    """Closed-form Hessians of ``psibar_t`` and ``psi_t^k`` at ``y``, ``(4, 3, t, 3)`` (the layout
-    of ``jax.jacfwd(_gradients)``)."""
-    _, factors, (_, psi, h) = _face_derivatives(y, faces, g)
-    hess = _hessian_entries(factors, psi, h, faces, g)
-    return jnp.stack([jnp.stack([jnp.stack(row, axis=-1) for row in hm]) for hm in hess])
-
-
 def _sc_point(x, faces, g, incidence, diag, rel_eps, nu, layout="blocks"):
     """``(phi, T, K)`` at one point. On the cage (within ``rel_eps * diag``) the limit from inside:
     the singular terms take their exact on-face / on-edge / on-vertex values (`cage_contact`),
@@ -304,59 +305,6 @@ def _somigliana_all(points, cage_vertices, triangles, nu, eps, batch_size, layou
 # posing: boundary tractions and corotation (docs/formulas.md §7.4)
 
 
-def _hat(w):
-    z = jnp.zeros_like(w[..., 0])
-    return jnp.stack(
-        [jnp.stack([z, -w[..., 2], w[..., 1]], -1), jnp.stack([w[..., 2], z, -w[..., 0]], -1),
-         jnp.stack([-w[..., 1], w[..., 0], z], -1)], -2)  # fmt: skip
-
-
-@jax.custom_jvp
-def polar_rotation(m: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """The rotation ``R`` in SO(3) maximizing ``tr(R^T m)`` (Kabsch / Umeyama), by SVD.
-
-    Its derivative is implicit: with ``m = R S``, ``dR = R [w]_x`` where
-    ``((tr S) I - S) w = vee(R^T dm - dm^T R)``, finite for repeated singular values (where
-    differentiating the SVD is not).
-    """
-    u, _, vt = jnp.linalg.svd(m)
-    d = jnp.sign(jnp.linalg.det(u) * jnp.linalg.det(vt))
-    d = jnp.where(d == 0, 1.0, d)
-    return (u * jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])[None, :]) @ vt
-
-
-@polar_rotation.defjvp
-def _polar_rotation_jvp(primals, tangents):
-    (m,), (dm,) = primals, tangents
-    r = polar_rotation(m)
-    s = r.T @ m
-    s = 0.5 * (s + s.T)
-    a = r.T @ dm - dm.T @ r
-    rhs = jnp.stack([a[2, 1], a[0, 2], a[1, 0]])
-    lhs = jnp.trace(s) * jnp.eye(3, dtype=m.dtype) - s
-    w = jnp.linalg.solve(lhs, rhs)
-    return r, r @ _hat(w)
-
-
-def similarity_registration(rest: Float[Array, "c 3"], deformed: Float[Array, "c 3"]):
-    """Umeyama 1991: ``(R, s, t)`` minimizing ``sum |s R v_i + t - v'_i|^2``."""
-    c0 = jnp.mean(rest, axis=0)
-    c1 = jnp.mean(deformed, axis=0)
-    a, b = rest - c0[None, :], deformed - c1[None, :]
-    cov = b.T @ a / rest.shape[0]
-    r = polar_rotation(cov)
-    var = jnp.mean(jnp.sum(a * a, axis=1))
-    s = jnp.trace(r.T @ cov) / var
-    return r, s, c1 - s * (r @ c0)
-
-
-def _cayley(m):
-    """Cayley map ``(I - m)(I + m)^{-1}`` of a stack ``(..., 3, 3)`` (its own inverse)."""
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=m.dtype), m.shape)
-    adj, det = _adjugate(eye + m)
-    return jnp.sum((eye - m)[..., :, :, None] * adj[..., None, :, :], axis=-2) / det[..., None, None]
-
-
 def _face_frames(vertices, triangles):
     p0, p1 = vertices[triangles[:, 0]], vertices[triangles[:, 1]]
     e1 = p1 - p0
@@ -428,8 +376,7 @@ def somigliana_deform(
     Jit-able and differentiable in `deformed_vertices` (the rotation's derivative is implicit).
     """
     nu = check_nu(nu)
-    if variant not in ("global", "local"):
-        raise ValueError(f"variant must be 'global' or 'local', got {variant!r}")
+    _check_variant(variant)
     t_vertex, k_face = jnp.asarray(t_vertex), jnp.asarray(k_face)
     if k_face.ndim not in (3, 4) or k_face.shape[-1] != 3 or (k_face.ndim == 4 and k_face.shape[-2] != 3):
         raise ValueError(f"k_face must have shape (n, t, 3, 3) or (n, t, 3), got {k_face.shape}")
@@ -511,7 +458,7 @@ def _deform_rows(
         frame_def = _face_frames(deformed, triangles)
         r_local = frame_def @ frame_rest.swapaxes(-1, -2)
         rel = jnp.einsum("ba,tbc->tac", r, r_local)  # R^T r_f
-        r_face = jnp.einsum("ab,tbc->tac", r, _cayley(blend * _cayley(rel)))
+        r_face = jnp.einsum("ab,tbc->tac", r, cayley(blend * cayley(rel)))
         stretch = lipman_stretch(rest, deformed, triangles)
         ratio = _areas(deformed, triangles) / area0
         s_f = blend * 0.5 * safe_sqrt(2.0 * stretch * stretch + 2.0 * ratio) + (1.0 - blend) * s_g
@@ -533,11 +480,11 @@ def _deform_rows(
         y = y + gemm(kn_rows.reshape(3 * n_points, t_count), tau)
         return y.reshape(n_points, 3) @ r.T
 
-    skew = _cayley(jnp.einsum("ba,tbc->tac", r, r_face))
+    skew = cayley(jnp.einsum("ba,tbc->tac", r, r_face))
     adjacency = jnp.sum(jax.nn.one_hot(triangles, c, dtype=dtype), axis=1)  # (t, c)
     weight = adjacency * area0[:, None]
     mean_skew = jnp.einsum("tc,tab->cab", weight, skew) / jnp.sum(weight, axis=0)[:, None, None]
-    r_vertex = jnp.einsum("ab,cbd->cad", r, _cayley(mean_skew))
+    r_vertex = jnp.einsum("ab,cbd->cad", r, cayley(mean_skew))
     local_v = jnp.einsum("cba,cb->ca", r_vertex, deformed)  # R_i^T v'_i
     # weight rows in the order (b, i, d) of t_rows[p, b, i, d] = T_i[b, d]; columns 0..2:
     # sum_i R_i T_i R_i^T v'_i; columns 3..11: M = sum_i R_i T_i R_i^T (row-major)
@@ -549,23 +496,9 @@ def _deform_rows(
     return _solve3(out[:, 3:].reshape(n_points, 3, 3), rhs)
 
 
-def _adjugate(m):
-    """Adjugate (transposed cofactors) and determinant of a stack of 3x3 matrices ``(..., 3, 3)``:
-    elementwise, so it vectorizes (a batched LAPACK solve of 3x3 systems does not)."""
-
-    def e(i, j):
-        return m[..., i % 3, j % 3]
-
-    cof = [[e(i + 1, j + 1) * e(i + 2, j + 2) - e(i + 1, j + 2) * e(i + 2, j + 1) for j in range(3)]
-           for i in range(3)]  # fmt: skip
-    det = sum(m[..., 0, j] * cof[0][j] for j in range(3))
-    adj = jnp.stack([jnp.stack([cof[j][i] for j in range(3)], axis=-1) for i in range(3)], axis=-2)
-    return adj, det
-
-
 def _solve3(m, b):
     """``m^{-1} b`` for stacks ``(n, 3, 3)``, ``(n, 3)`` (``m`` is near ``s I`` in the local variant)."""
-    adj, det = _adjugate(m)
+    adj, det = adjugate3(m)
     return jnp.sum(adj * b[:, None, :], axis=-1) / det[:, None]
 
 
@@ -573,8 +506,7 @@ def _compute(points, cage, *, nu=0.3, variant="global", blend=1.0, bulging=0.0, 
     """The arrays the pose reads, in its layout (`_deform_rows`): ``T`` by rows, and ``K_f n_f``
     by rows when the tractions vary per face, else only their sum."""
     check_nu(nu)
-    if variant not in ("global", "local"):
-        raise ValueError(f"variant must be 'global' or 'local', got {variant!r}")
+    _check_variant(variant)
     phi, t_rows, (kn_rows, kn_sum) = _somigliana_all(
         points, cage.vertices, cage.all_triangles, nu, eps, batch_size, layout="rows"
     )
