@@ -81,6 +81,12 @@ def test_loss_gradients_match_finite_differences(setup, loss):
     x0 = 0.5 * (np.asarray(cage.vertices) + truth)
     assert np.isfinite(f(x0))
     check_grads(f, (x0,), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
+    # the same objective as one frozen value, its fields overridden by keywords
+    objective = fit.FitObjective(loss=loss, target_faces=faces, constraints=constraints, smoothness=0.3,
+                                 edge_length=0.2, rigidity=0.1, symmetry="x")
+    total, terms = fit.fitting_loss(binding, x0, target, objective, rigidity=0.5)
+    np.testing.assert_allclose(total, f(x0), rtol=1e-12)
+    assert set(terms) == {"data", "constraints", "smoothness", "edge_length", "rigidity"}
 
 
 def test_regularizers_vanish_at_rest_and_rigid_motions(setup):
@@ -164,6 +170,8 @@ def test_errors(setup):
         fit.fit_cage(binding, points[:20], constraints=([0, 1], np.zeros((3, 3))))
     with pytest.raises(ValueError, match="unknown optimizer"):
         fit.fit_cage(binding, points[:20], optimizer="newton")
+    with pytest.raises(ValueError, match="unknown fitting options lr"):
+        fit.fit_cage(binding, points[:20], lr=0.1)
     with pytest.raises((TypeError, cj.CagejaxError), match="Binding"):
         fit.fit_cage(cage, points[:20])
     with pytest.raises(ValueError, match="both deformed_cage and target"):

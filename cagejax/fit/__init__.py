@@ -16,6 +16,7 @@ Losses are scale free: distances are divided by the rest cage's bounding-box dia
 the optimizers work on the displacement `(C - C_0) / L`.
 """
 
+from ._fit_cage import FitObjective as FitObjective
 from ._fit_cage import fit_cage as fit_cage
 from ._fit_cage import fitting_loss as fitting_loss
 from ._losses import LOSSES as LOSSES
@@ -40,6 +41,7 @@ __all__ = [
     "LOSSES",
     "ROBUST",
     "CageTopology",
+    "FitObjective",
     "FitResult",
     "ScanSchedule",
     "align_to_scan",

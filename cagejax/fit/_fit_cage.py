@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -22,6 +24,38 @@ from ._regularizers import (
     rigidity_energy,
     smoothness_energy,
 )
+
+
+class FitObjective(eqx.Module):
+    """The objective of `fit_cage` and `fitting_loss`, as one frozen value: `loss`,
+    `target_faces`, `constraints` and the term weights `constraint_weight`, `data_weight`,
+    `smoothness`, `edge_length`, `rigidity`; `symmetry`; the robust penalty `robust`,
+    `robust_scale`, `trim`; `one_sided` (each as described in `fit_cage`). Both functions take
+    these fields as keywords too, which override those of a given objective."""
+
+    loss: str = eqx.field(static=True, default="correspondence")
+    target_faces: Any = None
+    constraints: Any = None
+    constraint_weight: float = 100.0
+    data_weight: float = 1.0
+    smoothness: float = 0.0
+    edge_length: float = 0.0
+    rigidity: float = 0.0
+    symmetry: Any = None
+    robust: bool | str = False
+    robust_scale: float = 0.01
+    trim: float = 0.1
+    one_sided: bool = False
+
+
+def _objective(objective: FitObjective | None, options: dict) -> FitObjective:
+    names = {f.name for f in dataclasses.fields(FitObjective)}
+    unknown = sorted(set(options) - names)
+    if unknown:
+        raise OptionError(f"unknown fitting options {', '.join(unknown)}; the objective has {sorted(names)}")
+    if objective is not None and not isinstance(objective, FitObjective):
+        raise OptionError(f"objective must be a FitObjective, got {type(objective).__name__}")
+    return dataclasses.replace(FitObjective() if objective is None else objective, **options)
 
 
 class _FitData(eqx.Module):
@@ -81,8 +115,10 @@ def _robust_kind(robust) -> str:
     return robust
 
 
-def _prepare_fit(binding, target, *, loss, target_faces, constraints, constraint_weight, smoothness,
-                 edge_length, rigidity, symmetry, data_weight=1.0, robust_scale=0.01, trim=0.1):
+def _prepare_fit(binding, target, objective: FitObjective):
+    o = objective
+    loss, target_faces, constraints = o.loss, o.target_faces, o.constraints
+    robust_scale, trim = o.robust_scale, o.trim
     if not isinstance(binding, Binding):
         raise CagejaxError(f"expected a cagejax Binding, got {type(binding).__name__}")
     if loss not in LOSSES:
@@ -120,13 +156,8 @@ def _prepare_fit(binding, target, *, loss, target_faces, constraints, constraint
         if idx_np.size and (idx_np.min() < 0 or idx_np.max() >= binding.n_points):
             raise CagejaxError(f"constraint indices must be in [0, {binding.n_points})")
         idx = jnp.asarray(idx_np, dtype=jnp.int32)
-    weights = {
-        "data": data_weight,
-        "constraints": constraint_weight,
-        "smoothness": smoothness,
-        "edge_length": edge_length,
-        "rigidity": rigidity,
-    }
+    weights = {"data": o.data_weight, "constraints": o.constraint_weight, "smoothness": o.smoothness,
+               "edge_length": o.edge_length, "rigidity": o.rigidity}
     for k, w in weights.items():
         if not np.isfinite(w) or w < 0:
             raise OptionError(f"{k} weight must be a non-negative number, got {w}")
@@ -144,7 +175,7 @@ def _prepare_fit(binding, target, *, loss, target_faces, constraints, constraint
         target_corners=corners,
         constraint_index=idx,
         constraint_position=pos,
-        symmetry=_symmetry(np.asarray(binding.cage.vertices), symmetry),
+        symmetry=_symmetry(np.asarray(binding.cage.vertices), o.symmetry),
         robust_scale=jnp.asarray(robust_scale, dtype=dtype),
         trim=jnp.asarray(trim, dtype=dtype),
     )
@@ -154,53 +185,28 @@ def fitting_loss(
     binding: Binding,
     cage_vertices: Float[ArrayLike, "c 3"],
     target: Float[ArrayLike, "m 3"],
-    *,
-    loss: str = "correspondence",
-    target_faces=None,
-    constraints=None,
-    constraint_weight: float = 100.0,
-    data_weight: float = 1.0,
-    smoothness: float = 0.0,
-    edge_length: float = 0.0,
-    rigidity: float = 0.0,
-    symmetry=None,
-    robust: bool | str = False,
-    robust_scale: float = 0.01,
-    trim: float = 0.1,
-    one_sided: bool = False,
+    objective: FitObjective | None = None,
+    **options,
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
     """The objective of `fit_cage` at deformed cage vertices `cage_vertices`: `(total, terms)`,
     nearest neighbours found densely. Differentiable in `cage_vertices` (arguments as in `fit_cage`)."""
-    data = _prepare_fit(binding, target, loss=loss, target_faces=target_faces, constraints=constraints,
-                        constraint_weight=constraint_weight, smoothness=smoothness, edge_length=edge_length,
-                        rigidity=rigidity, symmetry=symmetry, data_weight=data_weight, robust_scale=robust_scale,
-                        trim=trim)
+    objective = _objective(objective, options)
+    data = _prepare_fit(binding, target, objective)
     u = (jnp.asarray(cage_vertices, dtype=data.rest.dtype) - data.rest) / data.scale
-    return _fit_loss_fn(loss, _robust_kind(robust), bool(one_sided))(u, data)
+    return _fit_loss_fn(objective.loss, _robust_kind(objective.robust), bool(objective.one_sided))(u, data)
 
 
 def fit_cage(
     binding: Binding,
     target: Float[ArrayLike, "m 3"],
+    objective: FitObjective | None = None,
     *,
-    loss: str = "correspondence",
-    target_faces=None,
-    constraints=None,
-    constraint_weight: float = 100.0,
-    data_weight: float = 1.0,
-    smoothness: float = 0.0,
-    edge_length: float = 0.0,
-    rigidity: float = 0.0,
-    symmetry=None,
-    robust: bool | str = False,
-    robust_scale: float = 0.01,
-    trim: float = 0.1,
-    one_sided: bool = False,
     solver="auto",
     optimizer=None,
     learning_rate: float | None = None,
     steps: int | None = None,
     init: Float[ArrayLike, "c 3"] | None = None,
+    **options,
 ) -> FitResult:
     """Fit the deformed cage of `binding` so that the posed model matches `target`.
 
@@ -215,19 +221,22 @@ def fit_cage(
       (`loss="correspondence"`, `m = n`), an unordered point cloud or scan (`"chamfer"`:
       symmetric Chamfer distance), or the vertices of a triangle mesh with `target_faces`
       (`"point_to_surface"`: posed points to the surface plus target vertices to the posed points).
+    - `objective`: a `FitObjective` holding the options below up to `one_sided` (default
+      `FitObjective()`); they can also be given as keywords (`loss=...`), which override it.
+    - `loss`: `"correspondence"` (default), `"chamfer"` or `"point_to_surface"` (see `target`).
     - `constraints`: `(indices (k,), positions (k, 3))`: selected model points pulled to given
-      positions (a penalty with weight `constraint_weight`). With `data_weight=0` and a
-      `rigidity`/`smoothness` prior this is handle-based editing.
-    - `smoothness`, `edge_length`, `rigidity`: weights of the uniform-Laplacian smoothness of the
-      cage displacement, the relative edge-length change, and the ARAP energy of the cage
+      positions (a penalty with weight `constraint_weight`, default 100). With `data_weight=0`
+      (default 1) and a `rigidity`/`smoothness` prior this is handle-based editing.
+    - `smoothness`, `edge_length`, `rigidity` (default 0): weights of the uniform-Laplacian
+      smoothness of the cage displacement, the relative edge-length change, and the ARAP energy of the cage
       (Sorkine & Alexa 2007), relative to the rest cage (to the pre-aligned rest cage for the
       scan solver).
     - `symmetry`: `None`, `"x"`/`"y"`/`"z"` or `(normal, point)`: keep the cage exactly
       symmetric about that plane (the rest cage must be symmetric; see `mirror_map`).
     - `robust`: `True` (Geman-McClure), `"huber"`, `"geman_mcclure"` or `"trimmed"`: a robust
       penalty of the residuals against outliers in the target (see `robust_mean`), with scale
-      `robust_scale` (relative to the diagonal; the scan solver adapts it to the residuals and
-      uses this as its floor) or trimmed fraction `trim`.
+      `robust_scale` (default 0.01, relative to the diagonal; the scan solver adapts it to the residuals and
+      uses this as its floor) or trimmed fraction `trim` (default 0.1).
     - `one_sided`: keep only the target-to-model term of `chamfer`/`point_to_surface`, for
       partial scans (unseen parts of the model have nothing to match).
     - `solver`: `"auto"` (the default: `ScanSchedule()` for `chamfer` and `point_to_surface`,
@@ -246,11 +255,10 @@ def fit_cage(
     """
     from ._scan import ScanSchedule, scan_fit
 
-    robust_kind = _robust_kind(robust)
-    data = _prepare_fit(binding, target, loss=loss, target_faces=target_faces, constraints=constraints,
-                        constraint_weight=constraint_weight, smoothness=smoothness, edge_length=edge_length,
-                        rigidity=rigidity, symmetry=symmetry, data_weight=data_weight, robust_scale=robust_scale,
-                        trim=trim)
+    objective = _objective(objective, options)
+    loss, target_faces, one_sided = objective.loss, objective.target_faces, objective.one_sided
+    robust_kind = _robust_kind(objective.robust)
+    data = _prepare_fit(binding, target, objective)
     if solver == "auto":
         solver = "descent" if loss == "correspondence" else ScanSchedule()
     x0 = None if init is None else jnp.asarray(init, dtype=data.rest.dtype)
