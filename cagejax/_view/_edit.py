@@ -159,19 +159,19 @@ class CageEdits:
     def drag_to(self, base: np.ndarray, indices, rotation, translation, center) -> None:
         self.vertices = self.moved(base, indices, rotation, translation, center)
 
-    def undo(self) -> bool:
-        if not self._undo:
+    def _step(self, source: list, sink: list) -> bool:
+        """Restore the last state of `source`, keeping the current one in `sink`."""
+        if not source:
             return False
-        self._redo.append(self.vertices)
-        self.vertices = self._undo.pop()
+        sink.append(self.vertices)
+        self.vertices = source.pop()
         return True
 
+    def undo(self) -> bool:
+        return self._step(self._undo, self._redo)
+
     def redo(self) -> bool:
-        if not self._redo:
-            return False
-        self._undo.append(self.vertices)
-        self.vertices = self._redo.pop()
-        return True
+        return self._step(self._redo, self._undo)
 
     def reset(self) -> None:
         self.set(self.rest)
