@@ -22,6 +22,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._cage import Cage
 from ._errors import CagejaxError, OptionError
 from ._gltf import glb_bytes, write_atomic
+from ._io import check_writable, face_block
 
 INTERPOLATIONS = ("linear", "catmull-rom")
 
@@ -188,11 +189,8 @@ def save_animation(
     frames = np.asarray(frames, dtype=np.float64)
     if frames.ndim != 3 or frames.shape[2] != 3:
         raise AnimationError(f"frames must have shape (f, n, 3), got {frames.shape}")
-    if not np.all(np.isfinite(frames)):
-        raise AnimationError("frames contain NaN or Inf; refusing to write them")
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if faces.size and (faces.min() < 0 or faces.max() >= frames.shape[1]):
-        raise AnimationError("face indices out of range of the frame vertices")
+    check_writable(frames, "frames", AnimationError)
+    faces = face_block(faces, 3, frames.shape[1], AnimationError)
     times = np.arange(len(frames)) / 24.0 if times is None else np.asarray(times, dtype=float).reshape(-1)
     if times.shape != (len(frames),) or np.any(np.diff(times) <= 0):
         raise AnimationError(f"times must be {len(frames)} increasing numbers")

@@ -277,6 +277,20 @@ def _write_off(path: Path, vertices: np.ndarray, faces: list[np.ndarray]) -> Non
     path.write_text("\n".join(lines) + "\n")
 
 
+def check_writable(vertices: np.ndarray, name: str, error: type[Exception]) -> None:
+    """Refuse (raise `error`) to write `vertices` that contain NaN or Inf."""
+    if not np.all(np.isfinite(vertices)):
+        raise error(f"{name} contain NaN or Inf; refusing to write them")
+
+
+def face_block(faces, width: int, n_vertices: int, error: type[Exception]) -> np.ndarray:
+    """`faces` as `(f, width)` int64 vertex indices; raise `error` unless all are in `[0, n_vertices)`."""
+    block = np.asarray(faces, dtype=np.int64).reshape(-1, width)
+    if block.size and (block.min() < 0 or block.max() >= n_vertices):
+        raise error(f"face indices out of range of the {n_vertices} vertices")
+    return block
+
+
 def save_mesh(path: str | os.PathLike, vertices, faces, quads=None) -> None:
     """Write a mesh. OBJ and OFF are written natively (quads kept, full float64 precision);
     other formats (PLY, STL, ...) through trimesh, with quads split into triangles."""
@@ -284,13 +298,9 @@ def save_mesh(path: str | os.PathLike, vertices, faces, quads=None) -> None:
     vertices = np.asarray(vertices, dtype=np.float64)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise MeshFormatError(f"vertices must have shape (n, 3), got {vertices.shape}")
-    if not np.all(np.isfinite(vertices)):
-        raise MeshFormatError("vertices contain NaN or Inf; refusing to write them")
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    quads = np.zeros((0, 4), dtype=np.int64) if quads is None else np.asarray(quads, dtype=np.int64).reshape(-1, 4)
-    for block in (faces, quads):
-        if block.size and (block.min() < 0 or block.max() >= len(vertices)):
-            raise MeshFormatError("face indices out of range")
+    check_writable(vertices, "vertices", MeshFormatError)
+    faces = face_block(faces, 3, len(vertices), MeshFormatError)
+    quads = face_block(() if quads is None else quads, 4, len(vertices), MeshFormatError)
     suffix = path.suffix.lower()
     with atomic_output(path) as tmp:
         if suffix == ".obj":

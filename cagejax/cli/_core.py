@@ -110,8 +110,8 @@ def _cmd_bind(args) -> int:
 
 def _load_deformed(path, rest):
     from .. import CageError
-    from .._io import split_faces
     from .._io import read_polygons as _read_polygons
+    from .._io import split_faces
 
     vertices, faces = _read_polygons(path)
     if vertices.shape != tuple(rest.vertices.shape):
