@@ -121,17 +121,7 @@ def register_embedding_method(
     """Register a coordinate type solved on a tet mesh of the cage interior: Lagrange, non-negative,
     global (not pointwise), for tri-quad cages, interior only, not differentiable through `bind`.
     `fields` are further `Method` fields (`progress`, `pose`)."""
-    properties = MethodProperties(
-        lagrange=True,
-        linear_precision=linear_precision,
-        positive=True,
-        pointwise=False,
-        closed_form=False,
-        faces="tri-quad",
-        exterior=False,
-        smoothness=smoothness,
-        needs_embedding=True,
-        differentiable=False,
-    )
+    properties = MethodProperties.of("lagrange positive needs_embedding", "tri-quad", smoothness,
+                                     linear_precision=linear_precision, differentiable=False)
     return register(Method(name=name, summary=summary, reference=reference, properties=properties,
                            compute=compute, options=options, **fields))  # fmt: skip
