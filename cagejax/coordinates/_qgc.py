@@ -54,9 +54,9 @@ from .._numerics import (
     vsub,
 )
 from .._registry import Method, MethodProperties, pointwise_options, register
-from ._green import green_face_terms, lipman_stretch, unit_normals
+from ._green import green_deform, green_face_terms, unit_normals
 from ._kernels import on_cage_mask as _on_cage_mask
-from ._kernels import signed_solid_angle_fraction
+from ._kernels import pose_inputs, signed_solid_angle_fraction
 from ._kernels import triangle_set as face_set
 
 _FOUR_PI = 4.0 * np.pi
@@ -464,20 +464,12 @@ def qgc_deform(
     quads: Int[ArrayLike, "q 4"],
 ) -> Float[Array, "n 3"]:
     """``x' = sum phi_i v'_i + sum_t psi_t s_t n'_t + sum_{q,k} psi_{q,k} sigma_{q,k} N'_k``."""
-    phi, psi, psi_quad = jnp.asarray(phi), jnp.asarray(psi), jnp.asarray(psi_quad)
-    deformed = jnp.asarray(deformed_vertices)
-    dtype = jnp.result_type(phi.dtype, deformed.dtype)
-    rest = jnp.asarray(rest_vertices).astype(dtype)
-    deformed = deformed.astype(dtype)
-    triangles = jnp.asarray(triangles, dtype=jnp.int32).reshape(-1, 3)
+    (phi, psi, psi_quad), rest, deformed = pose_inputs((phi, psi, psi_quad), rest_vertices, deformed_vertices)
+    out = green_deform(phi, psi, rest, deformed, jnp.asarray(triangles, dtype=jnp.int32).reshape(-1, 3))
     quads = jnp.asarray(quads, dtype=jnp.int32).reshape(-1, 4)
-    out = phi.astype(dtype) @ deformed
-    if triangles.shape[0]:
-        scaled = lipman_stretch(rest, deformed, triangles)[:, None] * unit_normals(deformed, triangles)
-        out = out + psi.astype(dtype) @ scaled
     if quads.shape[0]:
         corner = quad_corner_stretch(rest, deformed, quads)[:, :, None] * corner_normals(deformed, quads)
-        out = out + psi_quad.astype(dtype).reshape(phi.shape[0], -1) @ corner.reshape(-1, 3)
+        out = out + psi_quad.reshape(phi.shape[0], -1) @ corner.reshape(-1, 3)
     return out
 
 
