@@ -218,7 +218,9 @@ def read_polygons(path) -> tuple[np.ndarray, list[list[int]]]:
     return vertices, faces
 
 
-def _split_faces(faces: list[list[int]], path, *, keep_quads: bool):
+def split_faces(faces: list[list[int]], path, *, keep_quads: bool):
+    """Polygon faces as triangles `(f, 3)` and quads `(q, 4)`: quads kept when `keep_quads`, larger
+    faces fan-triangulated (with a warning naming `path`)."""
     tris, quads, n_large = [], [], 0
     for f in faces:
         if len(f) == 3:
@@ -237,7 +239,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read a mesh (OBJ, OFF natively; PLY, STL, GLB, ... through trimesh), keeping the vertex
     order of the file. Returns a `Mesh` with `.vertices (n, 3)` and triangle `.faces (f, 3)`."""
     vertices, faces = read_polygons(path)
-    tris, quads = _split_faces(faces, path, keep_quads=True)
+    tris, quads = split_faces(faces, path, keep_quads=True)
     all_tris = np.concatenate([tris, quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]).astype(np.int64)
     return Mesh(vertices=vertices, faces=all_tris, quads=quads)
 
@@ -249,7 +251,7 @@ def load_cage(path: str | os.PathLike, *, fix_orientation: bool = False, triangu
     inconsistent or inward orientation raises `CageError`.
     """
     vertices, faces = read_polygons(path)
-    tris, quads = _split_faces(faces, path, keep_quads=not triangulate)
+    tris, quads = split_faces(faces, path, keep_quads=not triangulate)
     if fix_orientation:
         tris, quads = orient_faces(vertices, tris, quads)
     try:
@@ -275,6 +277,20 @@ def _write_off(path: Path, vertices: np.ndarray, faces: list[np.ndarray]) -> Non
     path.write_text("\n".join(lines) + "\n")
 
 
+def check_writable(vertices: np.ndarray, name: str, error: type[Exception]) -> None:
+    """Refuse (raise `error`) to write `vertices` that contain NaN or Inf."""
+    if not np.all(np.isfinite(vertices)):
+        raise error(f"{name} contain NaN or Inf; refusing to write them")
+
+
+def face_block(faces, width: int, n_vertices: int, error: type[Exception]) -> np.ndarray:
+    """`faces` as `(f, width)` int64 vertex indices; raise `error` unless all are in `[0, n_vertices)`."""
+    block = np.asarray(faces, dtype=np.int64).reshape(-1, width)
+    if block.size and (block.min() < 0 or block.max() >= n_vertices):
+        raise error(f"face indices out of range of the {n_vertices} vertices")
+    return block
+
+
 def save_mesh(path: str | os.PathLike, vertices, faces, quads=None) -> None:
     """Write a mesh. OBJ and OFF are written natively (quads kept, full float64 precision);
     other formats (PLY, STL, ...) through trimesh, with quads split into triangles."""
@@ -282,13 +298,9 @@ def save_mesh(path: str | os.PathLike, vertices, faces, quads=None) -> None:
     vertices = np.asarray(vertices, dtype=np.float64)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise MeshFormatError(f"vertices must have shape (n, 3), got {vertices.shape}")
-    if not np.all(np.isfinite(vertices)):
-        raise MeshFormatError("vertices contain NaN or Inf; refusing to write them")
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    quads = np.zeros((0, 4), dtype=np.int64) if quads is None else np.asarray(quads, dtype=np.int64).reshape(-1, 4)
-    for block in (faces, quads):
-        if block.size and (block.min() < 0 or block.max() >= len(vertices)):
-            raise MeshFormatError("face indices out of range")
+    check_writable(vertices, "vertices", MeshFormatError)
+    faces = face_block(faces, 3, len(vertices), MeshFormatError)
+    quads = face_block(() if quads is None else quads, 4, len(vertices), MeshFormatError)
     suffix = path.suffix.lower()
     with atomic_output(path) as tmp:
         if suffix == ".obj":

@@ -6,7 +6,7 @@ element: the deformed normal term carries the unnormalized corner normals ``N'_k
 
     x' = sum_i phi_i v'_i + sum_t psi_t s_t n'_t + sum_{q,k} psi_{q,k} sigma_{q,k} N'_k
 
-(FORMULAS.md §6). The quad integrals are evaluated by a quadrature chosen per (point, quad) by
+(docs/formulas.md §6). The quad integrals are evaluated by a quadrature chosen per (point, quad) by
 distance, with ``N = q_u x q_v`` and ``r = q(u, v) - x``:
 
 - far quads: a tensor Gauss-Legendre rule of point samples of the smooth integrands
@@ -54,9 +54,9 @@ from .._numerics import (
     vsub,
 )
 from .._registry import Method, MethodProperties, pointwise_options, register
-from ._green import green_face_terms, lipman_stretch, unit_normals
+from ._green import green_deform, green_face_terms, unit_normals
 from ._kernels import on_cage_mask as _on_cage_mask
-from ._kernels import signed_solid_angle_fraction
+from ._kernels import pose_inputs, signed_solid_angle_fraction
 from ._kernels import triangle_set as face_set
 
 _FOUR_PI = 4.0 * np.pi
@@ -372,7 +372,7 @@ def qgc(
 ) -> tuple[Float[Array, "n c"], Float[Array, "n t"], Float[Array, "n q 4"]]:
     """Green coordinates of ``points`` for a tri-quad cage (Thiery & Boubekeur 2022).
 
-    Quads by the distance-adapted quadrature described in the module docstring (FORMULAS.md §6),
+    Quads by the distance-adapted quadrature described in the module docstring (docs/formulas.md §6),
     triangles by the Green closed form; identity reproduction and ``sum phi = 1`` are made
     exact inside by a least-norm projection. Deform with `qgc_deform`.
 
@@ -384,8 +384,10 @@ def qgc(
     - `eps`: on-cage tolerance relative to the cage's bounding-box diagonal.
     - `batch_size`: points evaluated at once; memory is `O(batch_size * (t + 64 q))`.
 
-    **Returns:** `(phi (n, c), psi (n, t), psi_quad (n, q, 4))`. Compiled on first call (jitted,
-    options static).
+    **Returns:** `(phi (n, c), psi (n, t), psi_quad (n, q, 4))`. Piecewise smooth in the points,
+    not C-inf: the rule of a quad changes where the nearest-quad ranking does (small jumps, not seen
+    above 1e-5 along a sampled segment of a 54-quad box) and the nearest patch point is clamped to
+    the parameter square. Compiled on first call (jitted, options static).
     """
     return _qgc(points, cage_vertices, triangles, quads, eps=static_float(eps),
                 batch_size=static_int(batch_size))  # fmt: skip
@@ -430,7 +432,7 @@ def _qgc(points, cage_vertices, triangles, quads, *, eps: float | None, batch_si
 
 def quad_corner_stretch(rest: Float[Array, "c 3"], deformed: Float[Array, "c 3"], quads, samples: int = 10):
     """Corner stretch ``sigma_{q,k} = sum b_k sigma_L / |N| / sum b_k sigma_a / |N|`` over a
-    ``samples^2`` midpoint grid (FORMULAS.md §6 item 5): ``sigma_L`` is Lipman's conformal
+    ``samples^2`` midpoint grid (docs/formulas.md §6 item 5): ``sigma_L`` is Lipman's conformal
     stretch of the bilinear map, ``sigma_a = |N'| / |N|``. Returns ``(q, 4)``."""
     g = (np.arange(samples) + 0.5) / samples
     u = jnp.asarray(np.repeat(g, samples))[None, :]
@@ -462,20 +464,12 @@ def qgc_deform(
     quads: Int[ArrayLike, "q 4"],
 ) -> Float[Array, "n 3"]:
     """``x' = sum phi_i v'_i + sum_t psi_t s_t n'_t + sum_{q,k} psi_{q,k} sigma_{q,k} N'_k``."""
-    phi, psi, psi_quad = jnp.asarray(phi), jnp.asarray(psi), jnp.asarray(psi_quad)
-    deformed = jnp.asarray(deformed_vertices)
-    dtype = jnp.result_type(phi.dtype, deformed.dtype)
-    rest = jnp.asarray(rest_vertices).astype(dtype)
-    deformed = deformed.astype(dtype)
-    triangles = jnp.asarray(triangles, dtype=jnp.int32).reshape(-1, 3)
+    (phi, psi, psi_quad), rest, deformed = pose_inputs((phi, psi, psi_quad), rest_vertices, deformed_vertices)
+    out = green_deform(phi, psi, rest, deformed, jnp.asarray(triangles, dtype=jnp.int32).reshape(-1, 3))
     quads = jnp.asarray(quads, dtype=jnp.int32).reshape(-1, 4)
-    out = phi.astype(dtype) @ deformed
-    if triangles.shape[0]:
-        scaled = lipman_stretch(rest, deformed, triangles)[:, None] * unit_normals(deformed, triangles)
-        out = out + psi.astype(dtype) @ scaled
     if quads.shape[0]:
         corner = quad_corner_stretch(rest, deformed, quads)[:, :, None] * corner_normals(deformed, quads)
-        out = out + psi_quad.astype(dtype).reshape(phi.shape[0], -1) @ corner.reshape(-1, 3)
+        out = out + psi_quad.reshape(phi.shape[0], -1) @ corner.reshape(-1, 3)
     return out
 
 
@@ -488,6 +482,6 @@ def _pose(binding, deformed_vertices):
 register(Method.of(
     qgc, "qgc", "Green coordinates for tri-quad cages: per-corner quad terms, exact identity reproduction",
     "Thiery & Boubekeur 2022 (QGC); global projection of Xiao & Chen 2025",
-    MethodProperties.of("linear_precision pointwise normal_control", "tri-quad", "C-inf"),
+    MethodProperties.of("linear_precision pointwise normal_control", "tri-quad", "piecewise C-inf"),
     outputs=("weights", "psi", "psi_quad"), pose=_pose, options=pointwise_options(),
 ))  # fmt: skip
