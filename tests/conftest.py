@@ -1,3 +1,13 @@
+import os
+
+# Tests check results, not speed, and most of their time is XLA compiling small programs: LLVM's
+# lowest optimization level about halves that (the compiled code runs slower, which the small
+# test inputs hardly notice). CAGEJAX_TEST_OPTIMIZE=1 keeps XLA's default.
+if os.environ.get("CAGEJAX_TEST_OPTIMIZE", "0") != "1" and "xla_backend_optimization_level" not in os.environ.get(
+    "XLA_FLAGS", ""
+):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
 import jax
 import numpy as np
 import pytest
