@@ -1,6 +1,7 @@
 import jax
 import numpy as np
 import pytest
+from _qgc_reference import qgc_quad_terms
 from jax.test_util import check_grads
 
 import cagejax as cj
@@ -33,27 +34,6 @@ def coords(tri_quad_cage, points):
                                             tri_quad_cage.quads))  # fmt: skip
 
 
-def _quadrature(x, v, quads, n=48):
-    """Converged Gauss-Legendre quadrature of the quad terms in the (u, v) parameter square."""
-    g, w = np.polynomial.legendre.leggauss(n)
-    g, w = 0.5 * (g + 1), 0.5 * w
-    u, vv = (m.reshape(-1) for m in np.meshgrid(g, g, indexing="ij"))
-    ww = np.outer(w, w).reshape(-1)
-    b = np.stack([(1 - u) * (1 - vv), u * (1 - vv), u * vv, (1 - u) * vv], 1)
-    phi, psi_q = np.zeros(len(v)), np.zeros((len(quads), 4))
-    for i, q in enumerate(quads):
-        p = v[q]
-        du = (1 - vv)[:, None] * (p[1] - p[0]) + vv[:, None] * (p[2] - p[3])
-        dv = (1 - u)[:, None] * (p[3] - p[0]) + u[:, None] * (p[2] - p[1])
-        r = b @ p - x
-        rn = np.linalg.norm(r, axis=1)
-        double = np.sum(np.cross(du, dv) * r, 1) / (4 * np.pi * rn**3)
-        for k in range(4):
-            phi[q[k]] += np.sum(ww * b[:, k] * double)
-            psi_q[i, k] = np.sum(ww * b[:, k] / (4 * np.pi * rn))
-    return phi, psi_q
-
-
 def test_equals_green_on_triangle_cages(l_prism, points):
     x = points + [1.0, 0.5, 0.7]  # inside the L
     phi, psi, psi_q = qgc(x, l_prism.vertices, l_prism.triangles, np.zeros((0, 4), int))
@@ -71,17 +51,21 @@ def test_reproduction_and_partition(tri_quad_cage, points, coords):
     np.testing.assert_allclose(rec, points, atol=1e-13)
 
 
-def test_quad_terms_match_quadrature(tri_quad_cage, points, coords):
-    """The graded 7 x 7 Riemann sum (then projected) approximates the exact integrals to a few 1e-3
-    (the scheme of the reference code; measured 1e-3 to 4e-3 for planar and perturbed quads)."""
-    phi, _, psi_q = coords
+def test_quad_terms_match_reference(tri_quad_cage, points):
+    """The quad terms (after the projection) against the converged reference quadrature
+    (docs/formulas.md §6, accuracy): interior points and points approaching a quad's centre
+    (measured <= 6e-9 in phi, <= 3e-8 diag in psi_quad)."""
     v = np.asarray(tri_quad_cage.vertices)
     tris, quads = np.asarray(tri_quad_cage.triangles), np.asarray(tri_quad_cage.quads)
-    for i in range(2):
-        ref_phi, ref_psi_q = _quadrature(points[i], v, quads)
-        g_phi, _ = green(points[i : i + 1], v, tris)
-        np.testing.assert_allclose(phi[i], ref_phi + np.asarray(g_phi[0]), atol=5e-3)
-        np.testing.assert_allclose(psi_q[i], ref_psi_q, atol=5e-3)
+    diag = np.linalg.norm(v.max(0) - v.min(0))
+    centre, face = v.mean(0), v[quads[1]].mean(0)
+    near = [centre + (1 - s) * (face - centre) for s in (1e-2, 1e-3)]
+    x = np.concatenate([points[: N_POINTS - 2], near])  # the fixture's shape: no new compilation
+    phi, _, psi_q = (np.asarray(a) for a in qgc(x, v, tris, quads))
+    ref_phi, ref_psi_q = qgc_quad_terms(x, v, quads)
+    g_phi, _ = green(x, v, tris)
+    np.testing.assert_allclose(phi, ref_phi + np.asarray(g_phi), atol=1e-6)
+    np.testing.assert_allclose(psi_q, ref_psi_q, atol=1e-6 * diag)
 
 
 def test_similarity_exact_affine_not(tri_quad_cage, points, coords):
