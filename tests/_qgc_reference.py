@@ -1,6 +1,6 @@
 """Converged quadrature of the QGC quad integrals (NumPy, float64), an independent reference.
 
-For a bilinear quad ``q(u, v)`` and a point ``x`` (Thiery & Boubekeur 2022; FORMULAS.md §6):
+For a bilinear quad ``q(u, v)`` and a point ``x`` (Thiery & Boubekeur 2022; docs/formulas.md §6):
 
     phi_k = int b_k (N . r) / (4 pi |r|^3) du dv,    psi_k = int b_k / (4 pi |r|) du dv,
 

@@ -10,7 +10,7 @@ from cagejax import shapes
 from cagejax.coordinates import green, green_deform
 from cagejax.coordinates._green import unit_normals
 
-# FORMULAS.md §13: cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
+# docs/formulas.md §13: cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
 GC_PHI_REF = [0.126277489018, 0.143941601953, 0.069101306346, 0.092248265941,
               0.100324088530, 0.163962965042, 0.072353587535, 0.231790695634]  # fmt: skip
 GC_PSI_REF = [0.116118283096, 0.123799541695, 0.124639061669, 0.118113608164, 0.094924377930,
@@ -113,7 +113,7 @@ def test_similarity_exact_and_affine_not(l_prism):
     np.testing.assert_allclose(green_deform(phi, psi, v, v @ a.T + b, t), x @ a.T + b, atol=1e-11)
     aff = np.diag([1.0, 2.0, 0.5])
     err = np.abs(np.asarray(green_deform(phi, psi, v, v @ aff.T, t)) - x @ aff.T).max()
-    assert err > 1e-2  # general affine maps are not reproduced (FORMULAS.md §5.5)
+    assert err > 1e-2  # general affine maps are not reproduced (docs/formulas.md §5.5)
 
 
 @pytest.mark.slow

@@ -11,7 +11,7 @@ import cagejax as cj
 from cagejax import shapes
 from cagejax.coordinates import mvc
 
-# FORMULAS.md §13: cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
+# docs/formulas.md §13: cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
 MVC_CUBE_REF = [0.101804993351, 0.168625239959, 0.050858960695, 0.078710805995,
                 0.094040840424, 0.185528926265, 0.053295205530, 0.267135027781]  # fmt: skip
 
@@ -75,7 +75,7 @@ def test_positive_inside_convex_and_negative_in_l(cube, l_prism):
     rng = np.random.default_rng(2)
     w = mvc(random_inside_box(rng, -1, 1, 100), cube.vertices, cube.triangles)
     assert np.all(w > 0)
-    # FORMULAS.md §13: MVC is negative at (1.7, 0.4, 0.3) in the L-prism, min at vertex 10
+    # docs/formulas.md §13: MVC is negative at (1.7, 0.4, 0.3) in the L-prism, min at vertex 10
     w = mvc(np.array([[1.7, 0.4, 0.3]]), l_prism.vertices, l_prism.triangles)[0]
     assert np.argmin(w) == 10
     np.testing.assert_allclose(w.min(), -0.0012483, atol=2e-6)

@@ -26,7 +26,7 @@ def test_positive_and_reproducing_in_non_convex_cage(l_prism):
     v, t = np.asarray(l_prism.vertices), l_prism.triangles
     x = np.concatenate([[[1.7, 0.4, 0.3]], random_inside_l(np.random.default_rng(0), 23)])
     w = _pmvc(x, v, t, n_directions=N_DIR)
-    # FORMULAS.md §13: MVC is negative here (vertex 10), PMVC is not
+    # docs/formulas.md §13: MVC is negative here (vertex 10), PMVC is not
     assert mvc(x[:1], v, t)[0, 10] < -1e-3
     assert np.all(w >= 0)
     np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-13)

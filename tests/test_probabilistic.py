@@ -20,7 +20,7 @@ import cagejax as cj
 from cagejax import shapes
 from cagejax.coordinates import NewtonConfig, OutsideCageError, mec, mlc
 
-# FORMULAS.md §13: MEC-1 on the triangulated cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
+# docs/formulas.md §13: MEC-1 on the triangulated cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
 MEC_CUBE_REF = [0.005490410027, 0.183797117424, 0.084709262254, 0.126003210296,
                 0.108266431187, 0.252446041360, 0.101533896550, 0.137753630903]  # fmt: skip
 N = 32
@@ -103,7 +103,7 @@ def _mec_reference(x, v, faces, prior="eq19"):
 
 
 def _mlc_reference(x, v, tris, normalized=True):
-    """Ströter et al. 2024, Section 7.2 (FORMULAS.md §12), naive NumPy: per-face mean vectors
+    """Ströter et al. 2024, Section 7.2 (docs/formulas.md §12), naive NumPy: per-face mean vectors
     ``m_f`` with their coefficients, averaged normalized (``t_i = sum m_f / |m_f|``) or not, the
     convex MLC on the averaged directions by damped Newton kept inside its domain, and the
     back-transform. Returns the coordinates and whether the Newton solve converged."""
@@ -357,7 +357,7 @@ def test_mec_prior_eq19_by_default_and_scale_invariant_option():
 
 
 def test_mlc_published_coordinates_missing_falls_back_and_flags():
-    """FORMULAS.md §12: on the 12-triangle cube the origin is outside the hull of the averaged
+    """docs/formulas.md §12: on the 12-triangle cube the origin is outside the hull of the averaged
     normalized directions at x = (0.0236, 0.9009, -0.7117); the point gets the unnormalized
     averaging (reproducing, positive), flagged in the binding."""
     v, t = np.asarray(CUBE.vertices), np.asarray(CUBE.triangles)

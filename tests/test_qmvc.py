@@ -21,7 +21,7 @@ def _bent_box():
 
 
 def _numpy_mvc(x, v, tris):
-    """Mean-vector MVC (FORMULAS.md §1.2) in plain numpy, for the oracle's large meshes."""
+    """Mean-vector MVC (docs/formulas.md §1.2) in plain numpy, for the oracle's large meshes."""
     e = v[tris] - x
     normals = [np.cross(e[:, (k + 1) % 3], e[:, (k + 2) % 3]) for k in range(3)]
     lens = [np.linalg.norm(n, axis=1) for n in normals]

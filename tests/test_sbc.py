@@ -10,7 +10,7 @@ from cagejax import shapes
 from cagejax.coordinates import mvc, sbc
 from cagejax.coordinates._sbc import NonPlanarFaceError, check_faces, pad_faces
 
-# FORMULAS.md §13: SBC on the 6-quad cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
+# docs/formulas.md §13: SBC on the 6-quad cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
 SBC_CUBE_REF = [0.066839554203, 0.152239532368, 0.056358390058, 0.124562523371,
                 0.096530823565, 0.234390089864, 0.080271232174, 0.188807854397]  # fmt: skip
 

@@ -23,7 +23,7 @@ from cagejax.coordinates._somigliana import (
     check_nu,
 )
 
-# FORMULAS.md §13 (cube [-1, 1]^3, x = (0.2, -0.1, 0.4), nu = 0.3, mu = 1)
+# docs/formulas.md §13 (cube [-1, 1]^3, x = (0.2, -0.1, 0.4), nu = 0.3, mu = 1)
 T0_REF = [[0.125055508512, 0.018097448912, 0.044807037151], [0.024969688273, 0.118409640097, 0.036322011384],
           [0.040773217917, 0.024801552129, 0.135367318447]]  # fmt: skip
 K0_REF = [[0.107359898609, 0.004863420893, 0.000363091824], [0.004863420893, 0.079620657787, 0.001810016487],
@@ -55,7 +55,7 @@ def l_coords(l_prism):
 
 
 def _quadrature(x, v, tris, nu, n=16):
-    """FORMULAS.md §7.2: each triangle split into 3 quads, n x n Gauss-Legendre per quad."""
+    """docs/formulas.md §7.2: each triangle split into 3 quads, n x n Gauss-Legendre per quad."""
     a = 1.0 / (4 * np.pi)
     b = a / (4 * (1 - nu))
     g, w = np.polynomial.legendre.leggauss(n)
