@@ -105,17 +105,26 @@ def test_closed_forms_agree_where_cagemodeler_is_right(spot_data, method, key, o
     assert _error(spot_data["cm"][key][bad], mean, cage).min() > 1e-3
 
 
-QGC_XFAIL = (
-    "QGC on quad cages differs from CageModeler's Riemann-sum QGC by up to 1.6e-3 of the diagonal "
-    "(median 5e-4) at every Spot vertex: QGC is being reworked (issue 14, tri-quad QGC)"
-)
-
-
 @pytest.mark.slow
-@pytest.mark.xfail(reason=QGC_XFAIL, strict=False)
-def test_qgc_quad_cage_agrees(spot_data):
+def test_qgc_quad_cage_right_where_cagemodeler_is_not(spot_data):
+    """QGC on the quad cage: CageModeler integrates the quads by a Riemann sum, off by up to
+    1.6e-3 of the diagonal (median 5e-4) at the Spot vertices. Against the converged reference
+    quadrature (`tests/_qgc_reference.py`, an independent NumPy evaluation of the quad integrals)
+    posed with the same deformed cage, cagejax agrees to 1e-6 of the diagonal and CageModeler
+    does not."""
+    from _qgc_reference import qgc_quad_terms
+
+    from cagejax.coordinates import qgc_deform
+
+    cage, deformed = spot_data["quad"], spot_data["quad_deformed"]
+    pick = np.random.default_rng(0).choice(len(spot_data["x"]), 24, replace=False)
     y, _ = _deformed(spot_data, "qgc", quad=True)
-    assert _error(y, spot_data["cm"]["quad_qgc"], spot_data["quad"]).max() < TOL
+    v, q = np.asarray(cage.vertices), np.asarray(cage.quads)
+    phi, psi_q = qgc_quad_terms(spot_data["x"][pick], v, q)
+    ref = np.asarray(qgc_deform(phi, np.zeros((len(pick), 0)), psi_q, v, deformed.vertices,
+                                np.zeros((0, 3), int), q))  # fmt: skip
+    assert _error(y[pick], ref, cage).max() < 1e-6
+    assert _error(spot_data["cm"]["quad_qgc"][pick], ref, cage).max() > 1e-4
 
 
 # ---- MLC: an independent long-double evaluation of the report's Section 7.2 construction -----
