@@ -383,3 +383,43 @@ def inverse_bilinear(corners, x_offset, n):
     rest = tuple(hh[a] - v * ff[a] for a in range(3))
     u = jnp.clip(safe_div(vdot(rest, base), vdot(base, base)), 0.0, 1.0)
     return list(bilinear_basis(u, v))
+
+
+# ---- view frames (far points) ---------------------------------------------------------------
+
+
+def view_frame(axis):
+    """Orthonormal frame ``(c, b1, b2)`` (SoA 3-vectors of ``axis``'s shape) with ``c`` along
+    ``axis`` (``(1, 0, 0)`` where ``axis`` is 0), and ``|axis|``.
+
+    Offsets ``e_k = e_0 + r_k`` of a face's corners from a far point are written in the frame
+    of ``e_0`` by `frame_offsets`: their components across ``c`` then come from the cage's own
+    differences ``r_k`` and keep full relative accuracy however far the point is.
+    """
+    length = safe_sqrt(vdot(axis, axis))
+    cx, cy = safe_div(axis[0], length), safe_div(axis[1], length)
+    cz = jnp.where(length == 0, 1.0, safe_div(axis[2], length))
+    # branch-free orthonormal basis (Duff et al. 2017, "Building an orthonormal basis, revisited")
+    sign = jnp.where(cz >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + cz)
+    b = cx * cy * a
+    b1 = (1.0 + sign * cx * cx * a, sign * b, -sign * cx)
+    b2 = (b, sign + cy * cy * a, -cy)
+    return ((cx, cy, cz), b1, b2), length
+
+
+def in_frame(frame, v):
+    """Components of the SoA 3-vector ``v`` in ``frame`` (`view_frame`)."""
+    return tuple(vdot(b, v) for b in frame)
+
+
+def frame_offsets(frame, length, r):
+    """Offsets ``e_0 + r`` in the frame of ``e_0`` (``length = |e_0|``, ``r`` SoA)."""
+    c, b1, b2 = frame
+    return length + vdot(c, r), vdot(b1, r), vdot(b2, r)
+
+
+def keep_or_axis(keep, e):
+    """Frame offsets ``e`` where ``keep``, else the frame axis ``(1, 0, 0)``: inputs of a branch
+    that `jnp.where` discards, kept finite (and with finite derivatives)."""
+    return tuple(jnp.where(keep, comp, z) for comp, z in zip(e, (1.0, 0.0, 0.0), strict=True))

@@ -25,7 +25,18 @@ from jaxtyping import Array, ArrayLike, Float, Int
 from .._errors import CagejaxError
 from .._numerics import safe_div, safe_sqrt, vcross, vdot, vsub
 from .._registry import Method, MethodProperties, pointwise_options, real, register
-from ._kernels import PolygonSet, arc_scale, closest_on_segment, normalized, pointwise, snap_to_vertex
+from ._kernels import (
+    PolygonSet,
+    arc_scale,
+    closest_on_segment,
+    frame_offsets,
+    keep_or_axis,
+    normalized,
+    pointwise,
+    snap_to_vertex,
+    view_frame,
+)
+from ._mvc import SMALL_ANGLE, _theta_over_sin_minus_one
 
 DEFAULT_PLANARITY_TOL = 1e-6
 
@@ -86,12 +97,50 @@ def check_faces(vertices: np.ndarray, faces: np.ndarray, planarity_tol: float | 
             )
 
 
-def _tan_half(axis, a, b):
-    """``tan(alpha / 2)`` for the signed angle ``alpha`` from ``a`` to ``b`` about ``axis`` (all
-    three orthogonal to ``axis``): ``axis . (a x b) / (|a||b| + a . b)``."""
+def gnomonic(e):
+    """Gnomonic coordinates ``y`` of offsets ``e`` in a view frame (`view_frame`), ``e / e[0] =
+    (1, y)``, and ``1 / |(1, y)| - 1`` (for `short_arc_mean_terms`)."""
+    y = tuple(safe_div(comp, e[0]) for comp in e[1:])
+    sq = y[0] * y[0] + y[1] * y[1]
+    root = jnp.sqrt(1.0 + sq)
+    return y, -sq / (root * (1.0 + root))
+
+
+def short_arc_mean_terms(y, tau, y_next, tau_next, theta):
+    """Terms of the spherical mean vector ``sum_i theta_i / 2 unit(e_i x e_{i+1})`` of a polygon
+    whose arcs ``theta_i`` are all shorter than `SMALL_ANGLE`, from the `gnomonic` coordinates
+    of its corners in a view frame whose axis points into the polygon; they sum to the mean
+    vector with full relative accuracy however small the polygon is (far points).
+
+    With ``Y_i = (1, y_i)`` and ``n_i = Y_i x Y_{i+1} = (y_i x y_{i+1}, rot(y_{i+1} - y_i))``,
+    an arc's term is ``(1 + beta_i) / 2 n_i``, ``1 + beta_i = (theta_i / sin theta_i) / (|Y_i|
+    |Y_{i+1}|)``. The cross components of ``n_i`` sum to zero around the polygon, so only
+    ``beta_i / 2`` of them is kept: every term is then of the size of the sum.
+    """
+    one = jnp.ones_like(y[0])
+    n = vcross((one, *y), (one, *y_next))
+    g = _theta_over_sin_minus_one(jnp.where(theta < SMALL_ANGLE, theta, 0.0))
+    a = tau + tau_next + tau * tau_next
+    beta = g + a + g * a
+    return 0.5 * (1.0 + beta) * n[0], 0.5 * beta * n[1], 0.5 * beta * n[2]
+
+
+def _next_slot(a):
+    """Values of the next slot of each face (padded slots hold the first corner)."""
+    return jnp.roll(a, -1, axis=1)
+
+
+def _tan_half(axis, a):
+    """``tan(alpha / 2)`` for the signed angles ``alpha`` from ``a`` to the next slot's ``b``
+    about ``axis`` (all orthogonal to ``axis``): ``sin / (1 + cos) = (1 - cos) / sin`` with
+    ``|a||b| sin = axis . (a x b)``, ``|a||b| cos = a . b``, the first form for ``|alpha| <= pi / 2``
+    (both lose accuracy near their pole); and ``|a|``."""
+    b = tuple(_next_slot(comp) for comp in a)
     na = safe_sqrt(vdot(a, a))
-    nb = safe_sqrt(vdot(b, b))
-    return safe_div(vdot(axis, vcross(a, b)), na * nb + vdot(a, b)), na
+    nab = na * _next_slot(na)
+    sin, cos = vdot(axis, vcross(a, b)), vdot(a, b)
+    acute = cos >= 0
+    return jnp.where(acute, safe_div(sin, nab + cos), safe_div(nab - cos, sin)), na
 
 
 def _sbc_point(x, polys: PolygonSet, tol):
@@ -99,20 +148,30 @@ def _sbc_point(x, polys: PolygonSet, tol):
     e = vsub(polys.cur, x)  # (f, k)
     e_next = vsub(polys.next, x)
     d = safe_sqrt(vdot(e, e))
-    cross = vcross(e, e_next)
-    scale, _, _ = arc_scale(cross, vdot(e, e_next))
-    mean = tuple(jnp.sum(scale * cr, axis=1) for cr in cross)  # face mean vectors, (f,)
+    # the mean vector and its spherical mean value coordinates, in a view frame per face along
+    # its first corner (`view_frame`): offsets across the frame come from the cage's edges
+    frame, d0 = view_frame(tuple(comp[:, 0] for comp in e))
+    frame = tuple(tuple(a[:, None] for a in b) for b in frame)
+    first = tuple(comp[:, :1] for comp in polys.cur)
+    ef = frame_offsets(frame, d0[:, None], vsub(polys.cur, first))
+    ef_next = tuple(_next_slot(comp) for comp in ef)
+    cross = vcross(ef, ef_next)
+    scale, _, theta = arc_scale(cross, vdot(ef, ef_next))
+    near_mean = tuple(jnp.sum(scale * cr, axis=1) for cr in cross)  # (f,)
+    # faces seen under small angles (far from x): the cancellation-free form
+    short = jnp.all(((theta < SMALL_ANGLE) | ~polys.valid) & (ef[0] > 0), axis=1)
+    y, tau = gnomonic(keep_or_axis(short[:, None], ef))
+    terms = short_arc_mean_terms(y, tau, tuple(_next_slot(comp) for comp in y), _next_slot(tau), theta)
+    mean = tuple(jnp.where(short, jnp.sum(t, axis=1), m) for t, m in zip(terms, near_mean, strict=True))
     mean_len = safe_sqrt(vdot(mean, mean))
     axis = tuple(safe_div(m, mean_len) for m in mean)
     axis_k = tuple(a[:, None] for a in axis)
 
     # spherical mean value coordinates of the mean vector's direction
-    a = vcross(axis_k, e)
-    a_next = vcross(axis_k, e_next)
-    tan_edge, sin_len = _tan_half(axis_k, a, a_next)  # edge i -> i+1, |axis x e_i|
+    tan_edge, sin_len = _tan_half(axis_k, vcross(axis_k, ef))  # edge i -> i+1, |axis x e_i|
     tan_prev = jnp.take_along_axis(tan_edge, polys.prev_slot, axis=1)
     ratio = jnp.where(polys.valid, safe_div(tan_prev + tan_edge, sin_len), 0.0)  # lambda~_i / d_i
-    denom = jnp.sum(ratio * vdot(axis_k, e), axis=1)  # sum_j lambda~_j cos(phi_j)
+    denom = jnp.sum(ratio * vdot(axis_k, ef), axis=1)  # sum_j lambda~_j cos(phi_j)
     # x close to the plane of a face: snap (inside) or drop (outside, O(height/distance) term)
     height = -vdot(polys.normal, tuple(comp[:, 0] for comp in e))
     # distance to each edge segment (padded slots: distance to the first vertex)
