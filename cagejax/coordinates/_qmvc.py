@@ -27,12 +27,17 @@ from ._kernels import (
     bilinear_basis,
     closest_on_segment,
     face_barycentric,
+    frame_offsets,
+    in_frame,
+    keep_or_axis,
     normalized,
     pointwise,
     snap_to_vertex,
     triangle_set,
+    view_frame,
 )
-from ._mvc import triangle_weights
+from ._mvc import SMALL_ANGLE, triangle_weights
+from ._sbc import gnomonic, short_arc_mean_terms
 
 DEFAULT_SAMPLES = 4  # the reference's "SAMPLING FOR SUBMISSION": 2n+1 = 9 nodes per axis
 
@@ -142,7 +147,11 @@ def _graded_nodes(c, n: int):
 def _quad_weights(x, quads: QuadSet, n_samples: int, tol, diag):
     """Per-quad, per-corner weights (unnormalized MVC contributions), on-patch flags and the
     bilinear weights of the on-patch points."""
-    e = tuple(vsub(c, x) for c in quads.corners)
+    # offsets e_k = q_k - x in a view frame along e_0 (`view_frame`): their components across
+    # it come from the quad's edges, so far points keep full relative accuracy
+    frame, d0 = view_frame(vsub(quads.corners[0], x))
+    e = tuple(frame_offsets(frame, d0, vsub(c, quads.corners[0])) for c in quads.corners)
+    corner_normals = tuple(in_frame(frame, n) for n in quads.corner_normals)
     pair = {(a, b): vcross(e[a], e[b]) for a in range(4) for b in range(a + 1, 4)}
 
     def cr(a, b):
@@ -150,9 +159,21 @@ def _quad_weights(x, quads: QuadSet, n_samples: int, tol, diag):
 
     # quad mean vector: sum of the arcs' theta_k / 2 * unit(e_k x e_{k+1})
     mean = (0.0, 0.0, 0.0)
+    theta = []
     for k in range(4):
         n_k = cr(k, (k + 1) % 4)
-        mean = _vadd(mean, _vscale(arc_scale(n_k, vdot(e[k], e[(k + 1) % 4]))[0], n_k))
+        scale, _, theta_k = arc_scale(n_k, vdot(e[k], e[(k + 1) % 4]))
+        mean = _vadd(mean, _vscale(scale, n_k))
+        theta.append(theta_k)
+    # quads seen under small angles (far from x): the cancellation-free form
+    short = (e[1][0] > 0) & (e[2][0] > 0) & (e[3][0] > 0) & (d0 > 0)
+    for theta_k in theta:
+        short = short & (theta_k < SMALL_ANGLE)
+    gno = [gnomonic(keep_or_axis(short, ek)) for ek in e]
+    far = (0.0, 0.0, 0.0)
+    for k in range(4):
+        far = _vadd(far, short_arc_mean_terms(*gno[k], *gno[(k + 1) % 4], theta[k]))
+    mean = tuple(jnp.where(short, f, m) for f, m in zip(far, mean, strict=True))
 
     # D_j = det of the columns other than j (in order); nu = (-D0, D1, -D2, D3) spans the null space
     w0_num = [0.0] * 4
@@ -177,7 +198,7 @@ def _quad_weights(x, quads: QuadSet, n_samples: int, tol, diag):
     uu, vv = un[:, :, None], vn[:, None, :]  # (q, m, 1), (q, 1, m)
     b = bilinear_basis(uu, vv)
     ek = tuple(tuple(c[:, None, None] for c in ei) for ei in e)
-    nk = tuple(tuple(c[:, None, None] for c in ni) for ni in quads.corner_normals)
+    nk = tuple(tuple(c[:, None, None] for c in ni) for ni in corner_normals)
     r = _vadd(*(_vscale(b[k], ek[k]) for k in range(4)))
     normal = _vadd(*(_vscale(b[k], nk[k]) for k in range(4)))
     r_sq = vdot(r, r)
@@ -190,7 +211,7 @@ def _quad_weights(x, quads: QuadSet, n_samples: int, tol, diag):
     weights = [w0[k] + lam * nu[k] for k in range(4)]
 
     # on the patch: project along the mean normal and check the distance
-    params, oks = line_patch_params(e, quads.mean_normal)
+    params, oks = line_patch_params(e, in_frame(frame, quads.mean_normal))
     on_patch = jnp.zeros(uc.shape, dtype=bool)
     best_u, best_v = uc, vc
     best_dist = jnp.full(uc.shape, jnp.inf, dtype=uc.dtype)
