@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from conftest import random_inside_l
 from jax.test_util import check_grads
+from test_sbc import SPOT_QUADS, far_points, far_tolerance
 
 import cagejax as cj
 from cagejax import shapes
@@ -187,3 +188,44 @@ def test_l_prism_quads_interior(l_prism):
     x = random_inside_l(np.random.default_rng(7), 10)
     oracle = tessellated_oracle(x, np.asarray(lq.vertices), np.zeros((0, 3), int), np.asarray(lq.quads), 24)
     assert np.abs(_qmvc(x, lq.vertices, None, lq.quads) - oracle).max() < 1e-2
+
+
+# ---- far points (issue #13) -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def spot_quads():
+    cage = cj.load_cage(SPOT_QUADS)
+    return np.asarray(cage.vertices), np.asarray(cage.quads)
+
+
+def test_far_points_keep_relative_accuracy(spot_quads):
+    """Spot's 66-quad cage, 1e2..1e6 diagonals away (issue: reproduction 3.7e-6 at 1e3, 4.4e-3
+    at 1e4, 4.4 at 1e5 before); reproduction is exact by construction, so it checks the mean
+    vectors and the null-space decomposition. Triangles go through `mvc` (its own far test)."""
+    v, q = spot_quads
+    x, dist, diag = far_points(v)
+    w = np.asarray(_qmvc(x, v, None, q))
+    assert np.all(np.abs(w @ v - x).max(1) / (dist * diag) < far_tolerance(dist))
+    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-14 * 1e6)
+
+
+def test_far_points_tri_cage(spot):
+    """A triangle cage (qmvc is `mvc` there), 1e2..1e6 diagonals away."""
+    v, t = np.asarray(spot[1].vertices), np.asarray(spot[1].triangles)
+    x, dist, diag = far_points(v)  # the directions of `mvc`'s far test, and its tolerance (its
+    # floor is direction dependent: 1.9e-9 at 1e5 and 6.8e-9 at 1e6 seen with seed 2)
+    w = np.asarray(_qmvc(x, v, t, None))
+    assert np.all(np.abs(w @ v - x).max(1) / (dist * diag) < np.where(dist <= 1e5, 1e-9, 1e-8))
+
+
+@pytest.mark.slow
+def test_far_points_float32_and_gradients(spot_quads):
+    v, q = spot_quads
+    x, dist, diag = far_points(v, n_dirs=1)
+    x32, v32 = jnp.asarray(x[1:2], jnp.float32), jnp.asarray(v, jnp.float32)
+    w32 = np.asarray(_qmvc(x32, v32, None, q), np.float64)
+    assert np.all(np.isfinite(w32))
+    assert np.abs(w32 @ v - x[1]).max() / (1e3 * diag) < 5e-3
+    g = jax.grad(lambda p: jnp.sum(_qmvc(p, v, None, q) @ v[:, 0] ** 2))(x[[0, 4]])  # 1e2 and 1e6
+    assert np.all(np.isfinite(np.asarray(g)))

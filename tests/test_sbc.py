@@ -1,3 +1,6 @@
+from decimal import Decimal, getcontext
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,8 +10,17 @@ from jax.test_util import check_grads
 
 import cagejax as cj
 from cagejax import shapes
+from cagejax._numerics import vcross, vdot
 from cagejax.coordinates import mvc, sbc
-from cagejax.coordinates._sbc import NonPlanarFaceError, check_faces, pad_faces
+from cagejax.coordinates._kernels import arc_scale, frame_offsets, view_frame
+from cagejax.coordinates._mvc import SMALL_ANGLE
+from cagejax.coordinates._sbc import (
+    NonPlanarFaceError,
+    check_faces,
+    gnomonic,
+    pad_faces,
+    short_arc_mean_terms,
+)
 
 # FORMULAS.md §13: SBC on the 6-quad cube [-1, 1]^3 at x = (0.2, -0.1, 0.4)
 SBC_CUBE_REF = [0.066839554203, 0.152239532368, 0.056358390058, 0.124562523371,
@@ -188,3 +200,142 @@ def test_jitted_gradients_match_finite_differences(l_prism):
     x = np.array([[0.3, 0.4, 0.6], [1.5, 0.2, 0.3]])
     v, t = np.asarray(l_prism.vertices), l_prism.triangles
     check_grads(jax.jit(lambda p: mvc(p, v, t)), (x,), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
+
+
+# ---- far points (issue #13) -------------------------------------------------------------------
+
+SPOT_QUADS = Path(__file__).parent / "data" / "cagemodeler" / "spot_quad_cage.obj"
+FAR = np.array([1e2, 1e3, 1e4, 1e5, 1e6])
+
+
+def far_points(v, n_dirs=4, seed=0):
+    """``n_dirs`` random directions at each distance of `FAR` (in bounding-box diagonals) from
+    the cage centre: points ``(len(FAR) * n_dirs, 3)``, their distances, and the diagonal."""
+    diag = np.linalg.norm(v.max(0) - v.min(0))
+    dirs = np.random.default_rng(seed).normal(size=(n_dirs, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dist = np.repeat(FAR, n_dirs)
+    return v.mean(0) + dist[:, None] * diag * np.tile(dirs, (len(FAR), 1)), dist, diag
+
+
+def far_tolerance(dist):
+    """Reproduction relative to the distance: float64 rounding of each face's terms, amplified
+    by the cancellation between the front and back of the cage (about distance / diagonal),
+    is about 2e-16 * distance here (measured up to 2.6e-9 at 1e6 on Spot, as for `mvc`)."""
+    return np.where(dist <= 1e5, 1e-9, 5e-9)
+
+
+def _decimal_sbc(x, v, faces, digits=45):
+    """SBC as in the module docstring (unit vectors, arc angles, mean vector, tan(alpha / 2)) in
+    `decimal` arithmetic: a reference for far points, where the float64 form of that formula
+    loses about three digits per decade of distance. Arcs must be shorter than pi / 2."""
+    getcontext().prec = digits
+    one = Decimal(1)
+
+    def dot(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    def cross(a, b):
+        return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+    def atan2(s, c):  # halvings, then the Taylor series of atan
+        assert c > 0
+        t, scale = s / c, 1
+        for _ in range(4):
+            t, scale = t / (one + (one + t * t).sqrt()), 2 * scale
+        total, term, k = Decimal(0), t, 0
+        while abs(term) > Decimal(10) ** -digits:
+            total, term, k = total + term / (2 * k + 1), -term * t * t, k + 1
+        return scale * total
+
+    x = [Decimal(float(c)) for c in x]
+    w = [Decimal(0)] * len(v)
+    for face in faces:
+        face = [int(i) for i in face if i >= 0]
+        k = len(face)
+        e = [[Decimal(float(c)) - xc for c, xc in zip(v[i], x, strict=True)] for i in face]
+        d = [dot(a, a).sqrt() for a in e]
+        u = [[c / di for c in a] for a, di in zip(e, d, strict=True)]
+        mean = [Decimal(0)] * 3
+        for i in range(k):
+            n = cross(u[i], u[(i + 1) % k])
+            length = dot(n, n).sqrt()
+            theta = atan2(length, dot(u[i], u[(i + 1) % k]))
+            mean = [m + theta / 2 * c / length for m, c in zip(mean, n, strict=True)]
+        mean_len = dot(mean, mean).sqrt()
+        axis = [m / mean_len for m in mean]
+        a = [cross(axis, ui) for ui in u]
+        sin = [dot(ai, ai).sqrt() for ai in a]
+        nxt = [(i + 1) % k for i in range(k)]
+        tan = [dot(axis, cross(a[i], a[j])) / (sin[i] * sin[j] + dot(a[i], a[j])) for i, j in enumerate(nxt)]
+        lt = [(tan[i - 1] + tan[i]) / sin[i] for i in range(k)]
+        denom = sum(lt[i] * dot(axis, u[i]) for i in range(k))
+        for i in range(k):
+            w[face[i]] += mean_len * lt[i] / denom / d[i]
+    total = sum(w)
+    return np.array([float(wi / total) for wi in w])
+
+
+@pytest.fixture(scope="module")
+def spot_quads():
+    cage = cj.load_cage(SPOT_QUADS)
+    return np.asarray(cage.vertices), np.asarray(cage.quads)
+
+
+def test_far_points_keep_relative_accuracy_quads(spot_quads):
+    """Spot's 66-quad cage, 1e2..1e6 diagonals away (issue: reproduction 7.6e-6 at 1e3, 9.1e-3
+    at 1e4, 14 at 1e5 before). Weights against the `decimal` reference: measured 5e-14 at 1e2,
+    3e-12 at 1e4, 4e-10 at 1e6 (relative to the largest)."""
+    v, q = spot_quads
+    x, dist, diag = far_points(v)
+    w = np.asarray(_sbc(x, v, q))
+    assert np.all(np.abs(w @ v - x).max(1) / (dist * diag) < far_tolerance(dist))
+    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-14 * 1e6)
+    for i in range(0, len(x), 9):  # 1e2, 1e4, 1e6 (two directions each, 4 per distance)
+        ref = _decimal_sbc(x[i], v, q)
+        assert np.abs(w[i] - ref).max() / np.abs(ref).max() < 2e-15 * dist[i]
+
+
+def test_far_points_keep_relative_accuracy_triangles(spot):
+    """On triangles SBC is MVC: the 120-vertex Spot cage, 1e2..1e6 diagonals away, against `mvc`
+    (issue: reproduction 1.1e-5 at 1e3 before)."""
+    v, t = np.asarray(spot[1].vertices), np.asarray(spot[1].triangles)
+    x, dist, diag = far_points(v, seed=1)
+    w = np.asarray(_sbc(x, v, t))
+    assert np.all(np.abs(w @ v - x).max(1) / (dist * diag) < far_tolerance(dist))
+    ref = np.asarray(mvc(x, v, t))
+    # both at their float64 floor: measured up to 2.1e-14 * distance (relative to the largest)
+    assert np.all(np.abs(w - ref).max(1) / np.abs(ref).max(1) < 5e-14 * dist)
+
+
+def test_short_arc_mean_vector_matches_arc_form():
+    """Where both are accurate (a polygon seen under 0.02..0.08 rad), the short-arc terms sum to
+    the mean vector of `arc_scale`; front and back (axis into and out of the polygon)."""
+    rng = np.random.default_rng(3)
+    angle = np.linspace(0, 2 * np.pi, 6, endpoint=False) + 0.2 * rng.random(6)
+    poly = np.stack([np.cos(angle), np.sin(angle), 0.3 * rng.random(6)], 1) * (0.2 + rng.random((6, 1)))
+    for x in (np.array([0.3, -0.2, 12.0]), np.array([1.0, 2.0, -30.0]), np.array([-4.0, 1.0, 20.0])):
+        e = poly - x
+        frame, d0 = view_frame(tuple(jnp.asarray(e[0])))
+        ef = frame_offsets(frame, d0, tuple(jnp.asarray((poly - poly[0]).T)))
+        ef_next = tuple(jnp.roll(c, -1) for c in ef)
+        cross = vcross(ef, ef_next)
+        scale, _, theta = arc_scale(cross, vdot(ef, ef_next))
+        assert float(jnp.max(theta)) < SMALL_ANGLE
+        ref = np.array([float(jnp.sum(scale * c)) for c in cross])
+        y, tau = gnomonic(ef)
+        terms = short_arc_mean_terms(y, tau, tuple(jnp.roll(c, -1) for c in y), jnp.roll(tau, -1), theta)
+        got = np.array([float(jnp.sum(c)) for c in terms])
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.linalg.norm(ref))
+
+
+@pytest.mark.slow
+def test_far_points_float32_and_gradients(spot_quads):
+    v, q = spot_quads
+    x, dist, diag = far_points(v, n_dirs=1)
+    w32 = np.asarray(_sbc(jnp.asarray(x[1:2], jnp.float32), jnp.asarray(v, jnp.float32), q), np.float64)
+    assert np.all(np.isfinite(w32))
+    # float32 rounding times the same cancellation (~1e3): measured 5e-4 relative
+    assert np.abs(w32 @ v - x[1]).max() / (1e3 * diag) < 5e-3
+    g = jax.grad(lambda p: jnp.sum(_sbc(p, v, q) @ v[:, 0] ** 2))(x[[0, 4]])  # 1e2 and 1e6
+    assert np.all(np.isfinite(np.asarray(g)))
