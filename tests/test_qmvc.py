@@ -202,6 +202,7 @@ def spot_quads():
     return np.asarray(cage.vertices), np.asarray(cage.quads)
 
 
+@pytest.mark.slow
 def test_far_points_keep_relative_accuracy(spot_quads):
     """Spot's 66-quad cage, 1e2..1e6 diagonals away (issue: reproduction 3.7e-6 at 1e3, 4.4e-3
     at 1e4, 4.4 at 1e5 before); reproduction is exact by construction, so it checks the mean
@@ -213,6 +214,7 @@ def test_far_points_keep_relative_accuracy(spot_quads):
     np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-14 * 1e6)
 
 
+@pytest.mark.slow
 def test_far_points_tri_cage(spot):
     """A triangle cage (qmvc is `mvc` there), 1e2..1e6 diagonals away."""
     v, t = np.asarray(spot[1].vertices), np.asarray(spot[1].triangles)

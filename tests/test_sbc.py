@@ -297,6 +297,7 @@ def test_far_points_keep_relative_accuracy_quads(spot_quads):
         assert np.abs(w[i] - ref).max() / np.abs(ref).max() < 2e-15 * dist[i]
 
 
+@pytest.mark.slow
 def test_far_points_keep_relative_accuracy_triangles(spot):
     """On triangles SBC is MVC: the 120-vertex Spot cage, 1e2..1e6 diagonals away, against `mvc`
     (issue: reproduction 1.1e-5 at 1e3 before)."""
