@@ -267,6 +267,7 @@ def test_per_region_scale():
         cages.generate(v, f, 30, resolution=8, scale=lambda p: -np.ones(len(p)))
 
 
+@pytest.mark.slow
 def test_voxel_cage_torus_keeps_hole(torus):
     v, f = torus
     cage = cages.generate(v, f, 40, "voxel", resolution=10, scale=0)

@@ -65,7 +65,7 @@ def test_adam_and_symmetry(setup):
                        "x")
 
 
-@pytest.mark.parametrize("loss", ["correspondence", "chamfer", "point_to_surface"])
+@pytest.mark.parametrize("loss", ["correspondence", "chamfer", pytest.param("point_to_surface", marks=pytest.mark.slow)])
 def test_loss_gradients_match_finite_differences(setup, loss):
     cage, points, truth = setup
     binding = cj.bind(points[:60], cage)

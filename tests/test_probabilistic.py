@@ -190,7 +190,7 @@ def test_reproduction_partition_positivity_and_reference(method, name):
         np.testing.assert_allclose(w[i], ref, atol=1e-8)
 
 
-@pytest.mark.parametrize("method", ["mec", "mlc"])
+@pytest.mark.parametrize("method", ["mec", pytest.param("mlc", marks=pytest.mark.slow)])
 def test_lagrange_at_vertices_faces_and_edges(method):
     """L-prism: delta at every vertex (including the concave ones 3 and 9), barycentric on faces,
     linear on edges."""
