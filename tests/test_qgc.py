@@ -1,4 +1,5 @@
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from _qgc_reference import qgc_quad_terms
@@ -113,8 +114,12 @@ def test_finite_on_and_near_the_cage(tri_quad_cage):
 def test_binding_gradients_finite_on_the_cage(tri_quad_cage):
     pts = _on_cage_points(tri_quad_cage)
     v, t, q = (np.asarray(a) for a in (tri_quad_cage.vertices, tri_quad_cage.triangles, tri_quad_cage.quads))
-    jac = jax.jacfwd(lambda p: qgc(p, v, t, q))(pts)
-    assert all(np.all(np.isfinite(j)) for j in jax.tree_util.tree_leaves(jac))
+    # a random projection of every output: a NaN or Inf anywhere in the Jacobian reaches the
+    # gradient (one reverse pass; a forward-mode Jacobian of the quadrature compiles for far longer)
+    rng = np.random.default_rng(5)
+    probes = [rng.normal(size=np.shape(a)) for a in qgc(pts, v, t, q)]
+    grad = jax.grad(lambda p: sum(jnp.vdot(r, a) for r, a in zip(probes, qgc(p, v, t, q), strict=True)))(pts)
+    assert np.all(np.isfinite(grad))
 
 
 @pytest.mark.slow
