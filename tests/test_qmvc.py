@@ -161,10 +161,13 @@ def test_float32_and_batching():
 def test_gradients():
     v, q = _bent_box()
     x = np.random.default_rng(6).uniform(-0.5, 0.5, (2, 3))
-    check_grads(lambda p: _qmvc(p, v, None, q), (x,), order=1, modes=("fwd",), atol=1e-6, rtol=1e-6)
+    check_grads(lambda p: _qmvc(p, v, None, q), (x,), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
     degenerate = np.array([v[3], 0.5 * (v[0] + v[1]), 0.25 * v[q[2]].sum(0), [5.0, 0.1, 0.2]])
-    jac_x = jax.jacfwd(lambda p: _qmvc(p, v, None, q))(degenerate)
-    assert np.all(np.isfinite(jac_x))
+    # a random projection of the weights: a NaN or Inf anywhere in the Jacobian reaches the
+    # gradient (one reverse pass; forward-mode Jacobians of this kernel take minutes to compile)
+    probe = np.random.default_rng(7).normal(size=(len(degenerate), len(v)))
+    grad = jax.grad(lambda p: jnp.vdot(probe, _qmvc(p, v, None, q)))(degenerate)
+    assert np.all(np.isfinite(grad))
 
 
 @pytest.mark.slow
