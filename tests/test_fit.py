@@ -201,7 +201,14 @@ def scan_case():
     posed = np.asarray(binding.deform(truth))
     rng = np.random.default_rng(0)
     cloud = posed[rng.permutation(len(posed))[:600]]
-    return cage, binding, truth, posed, cloud, rng
+    return cage, binding, truth, posed, cloud, rng.bit_generator.state
+
+
+def _rng(state):
+    """A generator in the fixture's state: each test draws the same numbers whatever ran before."""
+    rng = np.random.default_rng()
+    rng.bit_generator.state = state
+    return rng
 
 
 def _errors(res, truth, posed, cage):
@@ -213,7 +220,8 @@ def _errors(res, truth, posed, cage):
 
 @pytest.mark.parametrize("noise", [0.0, pytest.param(0.002, marks=pytest.mark.slow)])
 def test_scan_recovers_known_cage_from_shuffled_cloud(scan_case, noise):
-    cage, binding, truth, posed, cloud, rng = scan_case
+    cage, binding, truth, posed, cloud, rng_state = scan_case
+    rng = _rng(rng_state)
     rest_err = np.linalg.norm(truth - np.asarray(cage.vertices), axis=1).mean() / cage.diagonal()
     target = cloud + rng.normal(size=cloud.shape) * noise * cage.diagonal()
     res = fit.fit_cage(binding, target, loss="chamfer")
@@ -225,7 +233,8 @@ def test_scan_recovers_known_cage_from_shuffled_cloud(scan_case, noise):
 
 @pytest.mark.slow
 def test_scan_outliers_need_robust(scan_case):
-    cage, binding, truth, posed, cloud, rng = scan_case
+    cage, binding, truth, posed, cloud, rng_state = scan_case
+    rng = _rng(rng_state)
     target = cloud.copy()
     k = len(cloud) // 20
     target[rng.choice(len(cloud), k, replace=False)] = rng.uniform(posed.min(0), posed.max(0), (k, 3))
@@ -253,7 +262,8 @@ def test_scan_partial_one_sided(scan_case):
 def test_scan_point_to_surface(scan_case):
     """A deformed triangle mesh with its vertices shuffled (faces renumbered): `point_to_surface`
     matches posed points to the nearest target triangles (libigl's AABB tree)."""
-    cage, binding, truth, posed, _, rng = scan_case
+    cage, binding, truth, posed, _, rng_state = scan_case
+    rng = _rng(rng_state)
     faces = np.asarray(shapes.icosphere(3).triangles)
     order = rng.permutation(len(posed))
     new_index = np.empty_like(order)
