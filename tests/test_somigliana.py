@@ -259,8 +259,8 @@ def test_pose_gradients(l_prism, l_coords):
     grad = jax.grad(lambda d: somigliana_deform(t_vertex, k_face, v, d, t, nu=NU).sum())(v)
     assert np.all(np.isfinite(grad))
     # a global binding's pose, which reads sum_f K_f n_f only
-    t_rows = np.moveaxis(t_vertex[:2], 1, 2)
-    kn_sum = np.einsum("ntab,tb->na", k_face[:2], np.asarray(unit_normals(jnp.asarray(v), jnp.asarray(t))))
+    t_rows = jnp.asarray(np.moveaxis(t_vertex[:2], 1, 2))
+    kn_sum = jnp.asarray(np.einsum("ntab,tb->na", k_face[:2], np.asarray(unit_normals(jnp.asarray(v), jnp.asarray(t)))))
 
     def pose(d):
         return _deform_rows(t_rows, None, kn_sum, v, d, t, nu=NU, blend=0.0, bulging=0.0)
