@@ -136,15 +136,14 @@ def pose_table(args, cage, points, dtype, rng) -> None:
     many = jnp.asarray(v[None] + 0.02 * cage.diagonal() * rng.normal(size=(batch, *v.shape)), dtype)
     pose = jax.jit(cj.Binding.deform)
     grad = jax.jit(jax.grad(lambda b, d: jnp.sum(b.deform(d) ** 2), argnums=1))
-    sc = cj.bind(points, cage, method="somigliana")
     variants = [("mvc", cj.bind(points, cage, method="mvc"))]
-    # T and K do not depend on the pose options: one binding, re-optioned per variant
+    # each variant binds with its options: the global variant without bulging stores only
+    # sum_f K_f n_f, the others K_f n_f per face
     for opts in ({}, {"bulging": 1.0}, {"variant": "local"}, {"variant": "local", "bulging": 1.0}):
         if args.smoke and opts.get("bulging"):
             continue
-        options = tuple((k, opts.get(k, val)) for k, val in sc.options)
         label = "somigliana" + "".join(f" {k}={val}" for k, val in opts.items())
-        variants.append((label, cj.Binding(sc.method, options, sc.cage, sc.points, sc.weights, sc.extra)))
+        variants.append((label, cj.bind(points, cage, method="somigliana", **opts)))
     rows, ref = [], {}
     for label, b in variants:
         row = {"pose": label, "points": len(points)}
