@@ -176,8 +176,9 @@ def test_gradients_cage_vertices():
     x = np.random.default_rng(6).uniform(-0.5, 0.5, (2, 3))
     check_grads(lambda c: _qmvc(x, c, None, q), (v,), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
     degenerate = np.array([v[3], 0.5 * (v[0] + v[1]), 0.25 * v[q[2]].sum(0), [5.0, 0.1, 0.2]])
-    jac_v = jax.jacrev(lambda c: _qmvc(degenerate, c, None, q))(v)
-    assert np.all(np.isfinite(jac_v))
+    probe = np.random.default_rng(8).normal(size=(len(degenerate), len(v)))
+    grad = jax.grad(lambda c: jnp.vdot(probe, _qmvc(degenerate, c, None, q)))(v)
+    assert np.all(np.isfinite(grad))
 
 
 def test_errors():
