@@ -232,6 +232,16 @@ def test_cli_bad_input_one_line(files, existing, tmp_path, case, fragments):
     assert existing.read_bytes() == b"precious bytes"
 
 
+def _assert_interrupted(script, existing, timeout=None):
+    """Run `script` (a `bind` command that gets interrupted) in a subprocess: one line, exit 130,
+    the existing output untouched."""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"})  # fmt: skip
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip() == "cagejax bind: interrupted"
+    assert existing.read_bytes() == b"precious bytes"
+
+
 def test_cli_interrupt_prints_one_line_and_exits_130(files, existing):
     script = (
         "import sys, cagejax, cagejax.cli._core as core\n"
@@ -240,11 +250,7 @@ def test_cli_interrupt_prints_one_line_and_exits_130(files, existing):
         "from cagejax.cli import main\n"
         f"sys.exit(main(['bind', {str(files / 'spot.obj')!r}, {str(files / 'cage.obj')!r}, '-o', {str(existing)!r}]))\n"
     )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"})  # fmt: skip
-    assert proc.returncode == 130, proc.stderr
-    assert proc.stderr.strip() == "cagejax bind: interrupted"
-    assert existing.read_bytes() == b"precious bytes"
+    _assert_interrupted(script, existing)
 
 
 def test_cli_interrupt_while_jax_imports(files, existing):
@@ -263,11 +269,7 @@ def test_cli_interrupt_while_jax_imports(files, existing):
         f"{str(existing)!r}]\n"
         "sys.exit(cagejax.cli.main())\n"
     )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"})  # fmt: skip
-    assert proc.returncode == 130, proc.stderr
-    assert proc.stderr.strip() == "cagejax bind: interrupted"
-    assert existing.read_bytes() == b"precious bytes"
+    _assert_interrupted(script, existing)
 
 
 @pytest.mark.slow
@@ -282,11 +284,7 @@ def test_cli_sigint_during_work(files, existing):
         f"{str(existing)!r}, '-m', 'pmvc', '-O', 'n_directions={6 * 64 * 64}', '--no-progress']\n"
         "sys.exit(main())\n"
     )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=900,
-                          env={**os.environ, "CAGEJAX_COMPILE_CACHE": "0"})  # fmt: skip
-    assert proc.returncode == 130, proc.stderr
-    assert proc.stderr.strip() == "cagejax bind: interrupted"
-    assert existing.read_bytes() == b"precious bytes"
+    _assert_interrupted(script, existing, timeout=900)
 
 
 @pytest.mark.slow
