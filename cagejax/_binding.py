@@ -20,8 +20,7 @@ from . import _sharding
 from ._cage import Cage, CageError, array_fingerprint, float64_fingerprint
 from ._errors import CagejaxError, OptionError, SolverError
 from ._io import atomic_output
-from ._progress import progress_bar
-from ._registry import Method, get_method
+from ._registry import get_method
 
 BINDING_FORMAT = "cagejax-binding"
 BINDING_FORMAT_VERSION = 2  # 2: dtype-independent fingerprints of the cage and points (1 still loads)

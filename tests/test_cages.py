@@ -247,7 +247,7 @@ def test_voxel_cage_spot_coarse(spot):
 def test_voxel_cage_l_shape_keeps_concavity():
     v, f = _mesh(shapes.l_prism())
     cage = cages.generate(v, f, 30, "voxel", resolution=8, scale=0)
-    q = _assert_valid_enclosing(cage, v, f, 30)
+    _assert_valid_enclosing(cage, v, f, 30)
     hull = trimesh.Trimesh(v, f).convex_hull.volume
     assert cage.volume() < hull  # tighter than the convex hull: the concave corner is kept
 

@@ -260,7 +260,7 @@ def test_file_errors(tmp_path):
 
 
 def test_harmonic_solve_gradient():
-    c, (V, T, bi, bv) = cage("cube"), prepared("cube")
+    V, T, bi, bv = prepared("cube")
     L = emb.cotangent_laplacian(V, T)
     H = emb.harmonic_solve(L, bi, bv)
     np.testing.assert_allclose(H, igl.harmonic(V, T, bi, bv, 1), atol=1e-12)

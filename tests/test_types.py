@@ -5,15 +5,16 @@ import pytest
 
 import cagejax as cj
 from cagejax import coordinates as co
-from cagejax.coordinates._types import CLASS_NAMES
 
 
 def test_every_registered_method_has_a_value_class():
-    assert set(CLASS_NAMES) == set(cj.methods())
-    for name, class_name in CLASS_NAMES.items():
-        cls = getattr(co, class_name)
-        value = cls()
-        assert issubclass(cls, co.CoordinateType) and value.method_name == name
+    classes = {name: cls for name, cls in vars(co).items()
+               if isinstance(cls, type) and issubclass(cls, co.CoordinateType) and cls is not co.CoordinateType}
+    by_method = {cls.method_name: name for name, cls in classes.items()}
+    assert len(by_method) == len(classes) and set(by_method) == set(cj.methods())
+    for name, class_name in by_method.items():
+        assert class_name.lower() == name and classes[class_name].__name__ == class_name
+        value = classes[class_name]()
         registered = cj.methods()[name]
         assert value.options == {k: o.default for k, o in registered.options.items()}  # one default
         assert value.properties == registered.properties

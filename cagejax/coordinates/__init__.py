@@ -26,10 +26,19 @@ from ._somigliana import somigliana as somigliana
 from ._somigliana import somigliana_deform as somigliana_deform
 from ._types import CoordinateType as CoordinateType
 
-from ._types import CLASS_NAMES as _CLASS_NAMES  # isort: skip
 from ._types import _value_class  # isort: skip
 
-MVC, SBC, PMVC, QMVC, Green, QGC, Somigliana, MEC, MLC, Harmonic, BBW, LBC = (
-    _value_class(name, class_name) for name, class_name in _CLASS_NAMES.items()
-)
+# the curated exports: one value class per registered coordinate type, its registry name in CamelCase
+MVC = _value_class("mvc", "MVC")
+SBC = _value_class("sbc", "SBC")
+PMVC = _value_class("pmvc", "PMVC")
+QMVC = _value_class("qmvc", "QMVC")
+Green = _value_class("green", "Green")
+QGC = _value_class("qgc", "QGC")
+Somigliana = _value_class("somigliana", "Somigliana")
+MEC = _value_class("mec", "MEC")
+MLC = _value_class("mlc", "MLC")
+Harmonic = _value_class("harmonic", "Harmonic")
+BBW = _value_class("bbw", "BBW")
+LBC = _value_class("lbc", "LBC")
 del _value_class

@@ -76,10 +76,3 @@ def _value_class(method_name: str, class_name: str) -> type[CoordinateType]:
     for name, option in method.options.items():
         namespace[name] = eqx.field(default=option.default, static=True)
     return type(class_name, (CoordinateType,), namespace)
-
-
-# registry name -> class name (the registry's names in CamelCase)
-CLASS_NAMES = {
-    "mvc": "MVC", "sbc": "SBC", "pmvc": "PMVC", "qmvc": "QMVC", "green": "Green", "qgc": "QGC",
-    "somigliana": "Somigliana", "mec": "MEC", "mlc": "MLC", "harmonic": "Harmonic", "bbw": "BBW", "lbc": "LBC",
-}  # fmt: skip
