@@ -281,6 +281,28 @@ def test_failed_bind_keeps_the_previous_binding(editor):
         editor.rebind("nosuch")
 
 
+def test_closing_while_a_bind_runs_writes_nothing_to_the_stopped_server(tmp_path):
+    """The progress ticker and the bind worker outlive `close`: neither may write to the GUI of
+    the stopped server (viser warns, a warning is an error in the tests)."""
+    import threading
+
+    sphere = shapes.icosphere(1, radius=0.5)
+    raised = []
+    hook, threading.excepthook = threading.excepthook, lambda args: raised.append(args.exc_value)
+    try:
+        for _ in range(3):  # the close lands at different points of the ticker's sleep
+            viewer = cj.view((np.asarray(sphere.vertices), np.asarray(sphere.triangles)), shapes.cube(),
+                             show_cage=False, output_dir=tmp_path)  # fmt: skip
+            future = viewer.rebind("mvc", eps=1e-9)
+            time.sleep(0.1)
+            viewer.close()
+            future.exception(timeout=60)
+            time.sleep(0.4)  # longer than the ticker's sleep
+    finally:
+        threading.excepthook = hook
+    assert not raised, raised
+
+
 # -- the picture in a real browser ----------------------------------------------------------
 @pytest.fixture(scope="module")
 def page(editor):
@@ -366,6 +388,7 @@ def _raster(uv: np.ndarray, faces: np.ndarray, radius: int = 2) -> np.ndarray:
     return binary_dilation(mask, iterations=radius) if radius else mask
 
 
+@pytest.mark.slow
 def test_browser_draws_the_model(editor, page, spot):
     mesh, _ = spot
     image = _screenshot(page, editor)
@@ -381,6 +404,7 @@ def test_browser_draws_the_model(editor, page, spot):
     assert np.median(drawn[:, 0] - drawn[:, 2]) > 10
 
 
+@pytest.mark.slow
 def test_browser_picture_changes_only_where_the_model_moved(editor, page, spot):
     mesh, cage = spot
     before = _screenshot(page, editor)

@@ -64,6 +64,8 @@ class PanelMixin:
         except Exception as err:
             with self._lock:
                 self.last_error = f"{method}: {err}"
+                if self._closed:
+                    raise
                 self._gui_bind_status.content = (
                     f"**Bind failed** ({method}): {err}  \nkept {self._binding.method}"
                 )
@@ -71,6 +73,8 @@ class PanelMixin:
         with self._lock:
             self._binding = binding
             self.last_error = None
+            if self._closed:
+                return binding
             elapsed = time.perf_counter() - start
             n = len(self._rest_vertices)
             self._gui_bind_status.content = f"bound **{method}** in {elapsed:.2f} s ({n} points)"
@@ -80,13 +84,18 @@ class PanelMixin:
         return binding
 
     def _bind_ticker(self, future, method: str) -> None:
-        bar = self._gui_bind_progress
-        bar.visible = True
+        # GUI writes hold the lock and check `_closed` (set under it by `close`): none reaches a
+        # stopped server
         start = time.perf_counter()
-        while not future.done() and not self._closed:
-            self._gui_bind_status.content = f"binding **{method}** ... {time.perf_counter() - start:.1f} s"
+        while True:
+            with self._lock:
+                if self._closed:
+                    return
+                self._gui_bind_progress.visible = not future.done()
+                if future.done():
+                    return
+                self._gui_bind_status.content = f"binding **{method}** ... {time.perf_counter() - start:.1f} s"
             time.sleep(0.25)
-        bar.visible = False
 
     # -- GUI --------------------------------------------------------------------------------
     def _guarded(self, fn):

@@ -225,9 +225,10 @@ class Viewer(SceneMixin, PanelMixin, FilesMixin):
     # -- lifetime ---------------------------------------------------------------------------
     def close(self) -> None:
         """Stop the server (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
+        with self._lock:  # after this no thread of the viewer writes to the GUI
+            if self._closed:
+                return
+            self._closed = True
         self._executor.shutdown(wait=False, cancel_futures=True)
         with self._quiet():
             self.server.stop()
