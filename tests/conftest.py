@@ -60,3 +60,16 @@ def inside_mask(cage, points):
 
 
 __all__ = ["cj", "random_inside_box", "random_inside_l", "inside_mask"]
+
+
+# The default suite runs on two workers, whole files per worker, in collection order: the files
+# that take longest (measured) go first, so that the two workers finish together instead of one
+# waiting while the other runs a long file last. The order changes no result.
+_LONGEST_FIRST = ("test_fit", "test_mvc", "test_lbc", "test_sbc", "test_probabilistic", "test_multicage",
+                  "test_embedding", "test_cli", "test_green", "test_somigliana", "test_qgc", "test_cages",
+                  "test_qmvc", "test_binding", "test_augment", "test_sharding", "test_skeleton")  # fmt: skip
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: files keep their own order

@@ -66,7 +66,7 @@ def test_no_vtk_imported():
         "from cagejax import shapes\n"
         "from cagejax.embedding import tetrahedralize\n"
         "assert not [m for m in sys.modules if m.split('.')[0] in ('vtk', 'vtkmodules', 'pyvista')], 'import'\n"
-        "V, T = tetrahedralize(shapes.cube(), edge_length_fac=0.4)\n"
+        "V, T = tetrahedralize(shapes.cube(), optimize=False)\n"  # the mesher's code path, quickly
         "assert len(T) > 0\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('vtk', 'vtkmodules', 'pyvista')]\n"
         "assert not bad, bad[:5]\n"
