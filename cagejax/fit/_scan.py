@@ -16,8 +16,10 @@ cage, under large deformations.
 The stiff prior first recovers the large, smooth part of the deformation, where nearest
 neighbours are still far from their true partners and a free descent falls into a wrong local
 minimum; the weaker priors then let the cage fit details; the last, free stage removes the bias
-of the prior. Point-to-plane terms (both ways) let the matches slide along the surface. Robust penalties rescale with the residuals at each matching: `robust_scale` is
-`max(floor, factor * median residual)`.
+of the prior. Point-to-plane terms (both ways) let the matches slide along the surface; the last
+stage weighs them less, so that the plain distances stop the model sliding. Robust penalties
+rescale with the residuals at each matching: `robust_scale` is `max(floor, factor * median
+residual)`.
 """
 
 from __future__ import annotations
@@ -46,16 +48,18 @@ class ScanSchedule(eqx.Module):
     - `align_iterations`: trimmed-ICP iterations of the pre-alignment; `align_trim`: the
       fraction of worst matches it ignores.
     - `rigidity`: the ARAP weight of each stage (added to `fit_cage`'s `rigidity`). Default
-      `(1, 0.1, 0.01, 1e-3, 0)`: from nearly rigid one-rings to free vertices.
+      `(1, 0.1, 0.01, 1e-3, 1e-4, 0)`: from nearly rigid one-rings to free vertices.
     - `samples`: model points per stage (`None`: all), coarse to fine.
     - `plane`: weight per stage of a point-to-plane term (Chen & Medioni 1992) added to each
       squared residual of two-sided `chamfer`, `|d|^2 + plane (d . n)^2`: for the model-to-target
       matches `n` is the normal of the target cloud, for the target-to-model matches that of the
-      posed model (both by local PCA, Hoppe et al. 1992). It lets ICP converge along the surface
-      and makes the loss nearly blind to where on the surface the cloud's samples lie. Default
-      `(1000, 1000, 1000, 100, 1000)`: on Spot with a 5,000-point cloud (`bench_fitting.py`) a
-      last stage without it (the Chamfer distance itself) left the largest cage-vertex error at
-      0.029 of the diagonal, with it 0.016 (posed model 0.0072 and 0.0074).
+      posed model (both by local PCA, Hoppe et al. 1992). A large weight lets ICP converge along
+      the surface but leaves the model free to slide within it; the last stage lowers it so that
+      the plain distances pin that sliding down. Default `(1000, 1000, 1000, 100, 1000, 10)`:
+      on Spot with a 5,000-point cloud (`bench_fitting.py`) the posed model ends 0.0023 of the
+      diagonal from the true one (largest cage-vertex error 0.0069); a last stage at 1000 left
+      0.0074 (0.016), almost all of it sliding along the surface; at 0 (the Chamfer distance
+      itself) 0.0068 (0.017).
     - `iterations`: nearest-neighbour matchings per stage; `inner_steps`: L-BFGS steps between
       matchings.
     - `robust_factor`: robust scale over the median residual, per direction of the matches
@@ -68,9 +72,9 @@ class ScanSchedule(eqx.Module):
     align: str = eqx.field(static=True, default="similarity")
     align_iterations: int = eqx.field(static=True, default=30)
     align_trim: float = eqx.field(static=True, default=0.1)
-    rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 0.0))
-    samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None))
-    plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 1000.0))
+    rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 1e-4, 0.0))
+    samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None, None))
+    plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 1000.0, 10.0))
     iterations: int = eqx.field(static=True, default=10)
     inner_steps: int = eqx.field(static=True, default=10)
     robust_factor: float = eqx.field(static=True, default=10.0)
