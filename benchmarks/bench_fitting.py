@@ -1,6 +1,6 @@
 """Cage fitting to unordered scans: the scan solver of `fit_cage` against today's dense Adam fit.
 
-    python benchmarks/bench_fitting.py            # Spot and a bar, 5,000-point clouds
+    python benchmarks/bench_fitting.py            # Spot and a blob, 5,000-point clouds
     python benchmarks/bench_fitting.py --smoke    # seconds, for CI
 
 Cases: a model bound to its cage with MVC, deformed by a known cage (a smooth large deformation:
@@ -9,7 +9,7 @@ cage-vertex displacement is 8% of the cage diagonal), then 5,000 of the deformed
 in random order: clean, with Gaussian noise (0.2% of the diagonal per coordinate), or with 5% of
 them replaced by outliers uniform in the bounding box, or a partial scan (the half of the
 points on one side of a plane). Models: Spot subdivided once (11,714 vertices, its 120-vertex
-cage) and a capsule bar (a box cage, 6 x 2 x 2 quads).
+cage) and a lumpy asymmetric blob (10,242 vertices, a 58-vertex box cage of 6 x 2 x 2 quads).
 
 Errors are relative to the cage diagonal: `cage` the largest vertex error against the true cage,
 `model` the symmetric Hausdorff distance between the posed and the true deformed vertex sets.
@@ -23,35 +23,35 @@ model 5e-3, cage 2e-2 within 100x the bind time, twice that with noise or outlie
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
-Measured on a 2-core machine shared with other jobs (load about 20; MVC bind warm: Spot 2.55 s,
-bar 1.02 s; the robust rows used an earlier robust scale of 3x the median residual, the default
-is now 10x: Spot with outliers and `robust=True` then gave cage 0.136, model 0.0111):
+Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.52 s, blob 0.33 s):
 
-    model  target    method                         cold s  s      x bind  cage     model err  goal
-    -----  --------  -----------------------------  ------  -----  ------  -------  ---------  -------------------
-    spot   clean     descent adam, 25 of 500 steps  287.2   5745   2253    0.2344   0.04641    no (projected time)
-    spot   clean     scan (defaults)                181.4   25.22  9.889   0.02821  0.007116   no
-    spot   noise     scan (defaults)                27.03   23.29  9.132   0.02657  0.00738    yes
-    spot   outliers  scan (defaults)                27.05   29.37  11.52   0.3597   0.1465     no
-    spot   outliers  scan robust=True               134     10.69  4.192   0.1905   0.04373    no
-    spot   outliers  scan robust='trimmed'          114.7   39.09  15.33   0.1425   0.05797    no
-    spot   noise     scan robust=True               24.67   11.88  4.656   0.1975   0.01896    no
-    spot   partial   scan (defaults)                93.48   10.93  4.287   0.5151   0.2813     no
-    spot   partial   scan one_sided=True            95.9    26.92  10.55   0.2669   0.1535     no
-    spot   clean     scan, last stage plane=10      26.37   16.21  6.355   0.02668  0.007387   no
-    bar    clean     descent adam, 25 of 500 steps  167.1   3342   3289    0.2452   0.05306    no (projected time)
-    bar    clean     scan (defaults)                164.8   8.5    8.367   0.1308   0.0117     no
-    bar    noise     scan (defaults)                13.42   8.613  8.479   0.1439   0.01104    no
-    bar    outliers  scan (defaults)                8.051   8.816  8.679   0.9186   0.1792     no
-    bar    outliers  scan robust=True               182     17.18  16.91   0.1747   0.06961    no
-    bar    outliers  scan robust='trimmed'          163.8   5.338  5.254   0.1622   0.06765    no
-    bar    noise     scan robust=True               3.074   2.687  2.645   0.1799   0.06403    no
-    bar    partial   scan (defaults)                145.4   3.766  3.707   0.5761   0.4509     no
-    bar    partial   scan one_sided=True            117.7   2.909  2.864   0.2003   0.05765    no
-    bar    clean     scan, last stage plane=10      7.944   8.284  8.155   0.119    0.01222    no
+    model  target    method                         cold s  s      x bind  cage     model err  seen err  goal
+    -----  --------  -----------------------------  ------  -----  ------  -------  ---------  --------  -------------------
+    spot   clean     descent adam, 10 of 500 steps  12.41   620.7  1196    0.1813   0.07514              no (projected time)
+    spot   clean     scan (defaults)                29.64   7.311  14.09   0.00687  0.002287             yes
+    spot   noise     scan (defaults)                8.569   8.513  16.4    0.0224   0.007716             yes
+    spot   outliers  scan (defaults)                8.235   8.166  15.74   0.5267   0.1837               no
+    spot   outliers  scan robust=True               25.71   7.323  14.11   0.02666  0.007458             yes
+    spot   outliers  scan robust='trimmed'          35.59   12.46  24      0.05377  0.01329              no
+    spot   noise     scan robust=True               7.653   6.732  12.97   0.02213  0.007483             yes
+    spot   partial   scan one_sided=True            16.43   3.047  5.873   0.2667   0.1533     0.01209   no
+    spot   partial   scan one_sided, trimmed        24.32   5.285  10.19   0.2659   0.1534     0.01172   no
+    spot   surface   point_to_surface (defaults)    42.03   9.365  18.05   0.09477  0.01102              no
+    blob   clean     descent adam, 10 of 500 steps  13.99   699.7  2150    0.2579   0.02338              no (projected time)
+    blob   clean     scan (defaults)                30.24   5.359  16.47   0.08507  0.007587             no
+    blob   noise     scan (defaults)                6.163   5.957  18.3    0.07558  0.009727             no
+    blob   outliers  scan (defaults)                5.156   5.145  15.81   0.0885   0.008821             no
+    blob   outliers  scan robust=True               24.13   6.304  19.37   0.08806  0.007728             no
+    blob   outliers  scan robust='trimmed'          30.39   9.803  30.12   0.07788  0.007728             no
+    blob   noise     scan robust=True               5.974   5.519  16.96   0.07293  0.009664             no
+    blob   partial   scan one_sided=True            20.47   1.641  5.042   0.1514   0.04859    0.03664   no
+    blob   partial   scan one_sided, trimmed        21.57   2.879  8.847   0.2031   0.04522    0.03729   no
+    blob   surface   point_to_surface (defaults)    41.87   7.811  24      0.2022   0.009048             no
 
-    nearest neighbours both ways: Spot 11714 x 5000 KD-tree 0.11 s, dense JAX 9.2 s (84x);
-    bar 9218 x 5000 KD-tree 0.041 s, dense JAX 7.9 s (194x)
+    model  pairs         kd-tree s  dense jax s  dense / tree
+    -----  ------------  ---------  -----------  ------------
+    spot   11714 x 5000  0.01461    1.002        68.6
+    blob   10242 x 5000  0.01312    0.9558       72.88
 """
 
 from __future__ import annotations
