@@ -28,17 +28,10 @@ from ._types import CoordinateType as CoordinateType
 
 from ._types import _value_class  # isort: skip
 
-# the curated exports: one value class per registered coordinate type, its registry name in CamelCase
-MVC = _value_class("mvc", "MVC")
-SBC = _value_class("sbc", "SBC")
-PMVC = _value_class("pmvc", "PMVC")
-QMVC = _value_class("qmvc", "QMVC")
-Green = _value_class("green", "Green")
-QGC = _value_class("qgc", "QGC")
-Somigliana = _value_class("somigliana", "Somigliana")
-MEC = _value_class("mec", "MEC")
-MLC = _value_class("mlc", "MLC")
-Harmonic = _value_class("harmonic", "Harmonic")
-BBW = _value_class("bbw", "BBW")
-LBC = _value_class("lbc", "LBC")
+# the curated exports: one value class per registered coordinate type, named after it (acronyms of
+# up to four letters in capitals, words capitalized)
+MVC, SBC, PMVC, QMVC, Green, QGC, Somigliana, MEC, MLC, Harmonic, BBW, LBC = (
+    _value_class(name, name.upper() if len(name) <= 4 else name.capitalize())
+    for name in ("mvc", "sbc", "pmvc", "qmvc", "green", "qgc", "somigliana", "mec", "mlc", "harmonic", "bbw", "lbc")
+)
 del _value_class
