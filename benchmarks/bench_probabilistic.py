@@ -8,14 +8,17 @@ from the same run. Goals (issue 14): MEC at most 2.5x and MLC at most 4x MVC's w
 
     python benchmarks/bench_probabilistic.py [--smoke] [--float32] [--points N] [--repeat R]
 
-Recorded 2026-12-15, float64, 2 shared CPU cores under load (ratios vary by about 20% from run
-to run), 26,000 points, compile = first chunk of 8192, host-side checks included:
+Recorded 2026-12-21, float64, the otherwise idle 2-core machine, 26,000 points, compile = first
+chunk of 8192, host-side checks included, 1024 points per batched Newton solve (the default for
+this cage):
 
     method  compile_s  compile_vs_mvc  warm_s  warm_vs_mvc  max_repro_err/diag  fallback_points
-    mvc     6.028      1               1.137   1            3.9e-16             0
-    mec     6.523      1.08            2.581   2.27         9.7e-11             0
-    mlc     15.72      2.61            4.352   3.83         1.9e-11             54
+    mvc     4.087      1               0.5746  1            2.0e-15             0
+    mec     3.353      0.82            1.312   2.28         9.7e-11             0
+    mlc     6.862      1.68            2.065   3.59         1.9e-11             54
 
+With the former 128 points per solve, in a run of its own on the idle machine: mec 4.0x, mlc
+5.1x (2.3x and 3.8x when the machine was loaded, which slows the multithreaded MVC more).
 The same script on the previous implementation (optimistix per-point Newton, unnormalized MLC
 averaging), in a run of its own: mec 10.2x and mlc 10.5x MVC warm, compile 2.1x and 2.8x MVC.
 MLC's remaining cost is mostly the two dense (3t x c) incidence products per point (averaging

@@ -204,8 +204,11 @@ def _mec_block(xs, vertices, groups, diag, eps, outside_tol, prior, config):
 
 
 def default_block_size(work_per_point: int) -> int:
-    """Points per batched Newton solve: about 2^17 point-face pairs, between 128 and 2048."""
-    return int(min(2048, max(128, 2**17 // max(int(work_per_point), 1))))
+    """Points per batched Newton solve: about 2^20 point-face pairs, between 128 and 1024. Each
+    Newton iteration is a handful of small vectorized ops over the batch, so small batches are
+    dominated by per-iteration overhead (on Spot's 120-vertex cage, 26k points: 128 points per
+    batch bind in 3.4x MVC's time, 1024 in 2.2x, 4096 in 3.9x; `bench_probabilistic.py`)."""
+    return int(min(1024, max(128, 2**20 // max(int(work_per_point), 1))))
 
 
 def mec(
