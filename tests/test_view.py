@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -284,8 +285,6 @@ def test_failed_bind_keeps_the_previous_binding(editor):
 def test_closing_while_a_bind_runs_writes_nothing_to_the_stopped_server(tmp_path):
     """The progress ticker and the bind worker outlive `close`: neither may write to the GUI of
     the stopped server (viser warns, a warning is an error in the tests)."""
-    import threading
-
     sphere = shapes.icosphere(1, radius=0.5)
     raised = []
     hook, threading.excepthook = threading.excepthook, lambda args: raised.append(args.exc_value)

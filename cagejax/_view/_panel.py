@@ -52,6 +52,7 @@ class PanelMixin:
             if self._bind_future is not None and not self._bind_future.done():
                 raise ViewerError("a binding is already running")
             self._bind_future = self._executor.submit(self._bind_worker, method, options)
+            self._gui_bind_progress.visible = True
             threading.Thread(target=self._bind_ticker, args=(self._bind_future, method), daemon=True).start()
             return self._bind_future
 
@@ -91,8 +92,8 @@ class PanelMixin:
             with self._lock:
                 if self._closed:
                     return
-                self._gui_bind_progress.visible = not future.done()
                 if future.done():
+                    self._gui_bind_progress.visible = False
                     return
                 self._gui_bind_status.content = f"binding **{method}** ... {time.perf_counter() - start:.1f} s"
             time.sleep(0.25)
