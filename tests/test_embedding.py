@@ -87,6 +87,32 @@ def test_embed_cage_vertices_inserts_missing_vertices():
     np.testing.assert_allclose(emb.tet_volumes(V2, T2).sum(), 8.0, rtol=1e-3)
 
 
+@pytest.mark.parametrize("recorded", ["ftetwild_spot_a", "ftetwild_spot_b", "ftetwild_spot_c"])
+def test_embed_cage_vertices_fixes_up_recorded_ftetwild_meshes(recorded):
+    # fTetWild meshes of the Spot cage (edge_length_fac=0.1, 0.1, 0.035) that are hard to fix
+    # up: some cage vertices lie just outside the mesh, some are near-duplicates (1e-5 of the
+    # diagonal apart), snapping folds boundary slivers, and (c) has a tet whose three boundary
+    # vertices are nearly collinear. fTetWild's output changes from run to run, so these are
+    # recorded rather than regenerated.
+    _, c = shapes.spot()
+    data = np.load(Path(__file__).parent / "data" / f"{recorded}.npz")
+    V, T = emb.embed_cage_vertices(data["vertices"], data["tets"], c)
+    np.testing.assert_array_equal(V[: c.n_vertices], np.asarray(c.vertices, np.float64))
+    assert emb.tet_volumes(V, T).min() > 0
+    assert len(np.unique(T)) == len(V)
+    faces = emb.boundary_faces(T)
+    d, _, _ = igl.point_mesh_squared_distance(V[np.unique(faces)], np.asarray(c.vertices, float),
+                                              np.asarray(c.all_triangles, np.int64))  # fmt: skip
+    assert np.sqrt(d.max()) <= 1e-12 * c.diagonal()
+    # the boundary is one closed surface (every edge in two faces, Euler characteristic 2 for
+    # Spot's genus-0 cage): no interior vertex was exposed and no hole opened
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2)
+    assert len(np.unique(faces)) - len(counts) + len(faces) == 2
+    np.testing.assert_allclose(emb.tet_volumes(V, T).sum(), c.volume(), rtol=5e-3)
+
+
 @pytest.mark.parametrize("name", ["cube", "l_quads"])
 def test_boundary_conditions(name):
     c = cage(name)

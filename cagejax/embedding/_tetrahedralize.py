@@ -58,6 +58,51 @@ def _repair_inverted(tv, tets, movable, min_volume, max_rounds=50):
     return tv, int((tet_volumes(tv, tets) <= min_volume).sum())
 
 
+def _untangle(tv, tets, movable, min_volume):
+    """Move each movable vertex of a non-positive tet to the Chebyshev centre of its star's
+    kernel: the point farthest from the planes on which its incident tets' volumes vanish (a
+    linear programme, since each volume is affine in the vertex). Tets without a vertex of
+    their own are left alone. Returns the vertices and the number of tets still non-positive."""
+    from scipy.optimize import linprog
+
+    tv = tv.copy()
+    star = None
+    for _ in range(3):
+        bad = tet_volumes(tv, tets) <= min_volume
+        verts = np.unique(tets[bad].reshape(-1))
+        verts = verts[movable[verts]]
+        if not bad.any() or len(verts) == 0:
+            break
+        if star is None:
+            star = _vertex_tets(tets, len(tv))
+        for v in verts:
+            around = tets[star[v]]
+            x0 = tv[v].copy()
+            h = float(np.max(np.linalg.norm(tv[around.reshape(-1)] - x0, axis=1)))
+            vol0 = tet_volumes(tv, around)
+            grad = np.empty((len(around), 3))
+            for i in range(3):  # each volume is affine in tv[v]: differences are exact gradients
+                tv[v] = x0 + h * np.eye(3)[i]
+                grad[:, i] = (tet_volumes(tv, around) - vol0) / h
+            tv[v] = x0
+            norm = np.maximum(np.linalg.norm(grad, axis=1), np.finfo(float).tiny)
+            # maximise the distance s to the planes: vol0 + grad @ d >= s |grad|, |d_i| <= h, in
+            # units of h and per unit normal (volumes of near-degenerate tets are far below the
+            # solver's tolerances)
+            res = linprog(
+                c=[0.0, 0.0, 0.0, -1.0],
+                A_ub=np.concatenate([-grad / norm[:, None], np.ones((len(around), 1))], axis=1),
+                b_ub=vol0 / (norm * h),
+                bounds=[(-1.0, 1.0)] * 3 + [(None, 1.0)],
+                method="highs",
+            )
+            if res.status == 0 and res.x[3] > 0:
+                tv[v] = x0 + h * res.x[:3]
+                if tet_volumes(tv, around).min() <= min_volume:
+                    tv[v] = x0
+    return tv, int((tet_volumes(tv, tets) <= min_volume).sum())
+
+
 @contextlib.contextmanager
 def _in_temporary_directory():
     cwd = os.getcwd()
@@ -144,11 +189,13 @@ def tetrahedralize(
     2. each cage vertex is snapped onto its nearest boundary vertex when that is within 0.3 local
        edge lengths, not yet used, and the move keeps its tets positive (fTetWild keeps most cage
        vertices exactly); otherwise (cage vertices merged by fTetWild's envelope, e.g. the tiny
-       edges of the Spot cage) it is inserted by splitting the tets containing it, or the nearest
-       boundary tet when it lies just outside a chord;
-    3. tets still inverted are repaired by smoothing their interior vertices; flat slivers with
-       all four vertices on the cage (volume below 1e-6 diag^3) are dropped (`EmbeddingError`
-       if anything else is left inverted: use a smaller `edge_length_fac`);
+       edges of the Spot cage) it is inserted: by splitting the tets containing it, or, when it
+       lies outside the mesh, by splitting in the closest boundary point and moving that new
+       vertex out onto it (only the boundary changes; no interior vertex is exposed);
+    3. tets still inverted are repaired: their interior vertices are smoothed, then moved to the
+       centre of the region where all their tets are positive (a small linear programme); flat
+       slivers with all four vertices on the cage (volume below 1e-6 diag^3) are dropped
+       (`EmbeddingError` if anything else is left inverted: use a smaller `edge_length_fac`);
     4. vertices are reordered so that vertex `j < c` is cage vertex `j`, and tets are oriented
        positively (`tet_volumes > 0`).
 
@@ -161,7 +208,8 @@ def tetrahedralize(
       length of a regular tet of that volume; overrides `edge_length_fac`).
     - `epsilon`, `optimize`, `simplify`, `num_threads`, `coarsen`: passed to fTetWild
       (`epsilon` is its relative envelope size; smaller is more faithful but much slower).
-      The default `num_threads=1` makes the mesh reproducible (fTetWild's parallel runs are not).
+      fTetWild's meshes differ from run to run, even with `num_threads=1`: the fix-up and the
+      tests do not rely on any particular mesh.
     - `retries`: if the fix-up fails, mesh again up to this many times with a 7% smaller edge
       length each time.
 
@@ -207,28 +255,19 @@ def tetrahedralize(
     raise error
 
 
-def _insert_point(tv, tt, p, rel_eps=1e-9):
-    """Insert `p` into the tet mesh by splitting every tet whose closure contains it.
-
-    A tet containing `p` with barycentrics `lam` is replaced by the tets obtained by replacing
-    corner `k` with `p` for each `lam_k > 0` (1-to-4 inside, 1-to-3 on a face, 1-to-2 on an edge,
-    consistently across shared faces). A `p` just outside the mesh (on the cage, beyond the
-    chord of a boundary face) splits the nearest boundary tet the same way, which adds the thin
-    pyramid between the face and `p`.
-    """
+def _split_at(tv, tt, p, rel_eps=1e-9):
+    """Add vertex `p`, which lies in the closure of the mesh, by splitting every tet whose closure
+    contains it: a tet with barycentrics `lam` is replaced by the tets obtained by replacing
+    corner `k` with `p` for each `lam_k > 0` (1-to-4 inside, 1-to-3 on a face, 1-to-2 on an
+    edge, consistently across shared faces)."""
     x = tv[tt]
     D = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)
     l123 = np.einsum("nij,nj->ni", np.linalg.inv(D), p[None, :] - x[:, 0])
     lam = np.concatenate([1.0 - l123.sum(axis=1, keepdims=True), l123], axis=1)
     hit = np.flatnonzero(lam.min(axis=1) >= -rel_eps)
-    if len(hit) == 0:  # outside: the boundary tet whose face is nearest to p
-        bf_tet = np.flatnonzero(np.sum(lam < -rel_eps, axis=1) == 1)
-        if len(bf_tet) == 0:
-            raise EmbeddingError(f"cannot insert cage vertex {p.tolist()}: it is far outside the tet mesh")
-        centre = x[bf_tet].mean(axis=1)
-        hit = bf_tet[[np.argmin(np.linalg.norm(centre - p[None, :], axis=1))]]
+    if len(hit) == 0:
+        return None
     q = len(tv)
-    tv = np.concatenate([tv, p[None, :]])
     new = []
     for t in hit:
         for k in range(4):
@@ -238,7 +277,42 @@ def _insert_point(tv, tt, p, rel_eps=1e-9):
                 new.append(tet)
     keep = np.ones(len(tt), dtype=bool)
     keep[hit] = False
-    return tv, np.concatenate([tt[keep], np.asarray(new, dtype=np.int64).reshape(-1, 4)]), q
+    return np.concatenate([tv, p[None, :]]), np.concatenate([tt[keep], np.asarray(new, dtype=np.int64)]), q
+
+
+def _insert_point(tv, tt, p, fixed, snap=0.1):
+    """Make `p` a vertex of the tet mesh.
+
+    Inside the mesh, the tets around `p` are split (`_split_at`). Outside (a cage vertex beyond
+    fTetWild's surface), the closest point of the mesh boundary is split in, with barycentrics
+    below `snap` on its boundary face rounded to zero (so that it lands on a face, an edge or a
+    vertex without creating slivers), and that new vertex is then moved out to `p`. Only the
+    boundary changes: no interior vertex is exposed. Returns `None` if the move would invert a
+    tet (the caller reports it) or the boundary vertex to reuse is already `fixed`.
+    """
+    import igl
+
+    inside = _split_at(tv, tt, p)
+    if inside is not None:
+        return inside
+    faces = boundary_faces(tt)
+    _, f, closest = igl.point_mesh_squared_distance(p[None, :], tv, faces)
+    corners = tv[faces[f[0]]]
+    bary = np.asarray(igl.barycentric_coordinates(closest, corners[0:1], corners[1:2], corners[2:3]))[0]
+    for threshold in (snap, 1e-3 * snap):  # a fixed vertex (near-duplicate cage vertices) is not reused
+        rounded = np.where(bary < threshold, 0.0, bary)
+        rounded /= rounded.sum()
+        v = int(faces[f[0], np.argmax(rounded)])
+        if np.count_nonzero(rounded) > 1 or not fixed[v]:
+            break
+    else:
+        return None
+    if np.count_nonzero(rounded) == 1:  # the closest boundary point is a vertex: move that vertex
+        tv = tv.copy()
+    else:
+        tv, tt, v = _split_at(tv, tt, rounded @ corners)
+    tv[v] = p  # flat boundary slivers around `v` may fold: the caller drops or repairs them
+    return tv, tt, v
 
 
 def embed_cage_vertices(tet_vertices, tets, cage: Cage, *, _diag=None) -> tuple[np.ndarray, np.ndarray]:
@@ -280,7 +354,15 @@ def embed_cage_vertices(tet_vertices, tets, cage: Cage, *, _diag=None) -> tuple[
         else:
             tv[v] = old
     for j in np.flatnonzero(chosen < 0):
-        tv, tt, chosen[j] = _insert_point(tv, tt, cage_v[j])
+        fixed = np.zeros(len(tv), dtype=bool)
+        fixed[chosen[chosen >= 0]] = True
+        inserted = _insert_point(tv, tt, cage_v[j], fixed)
+        if inserted is None:
+            raise EmbeddingError(
+                f"cage vertex {j} cannot be added to the tet mesh without inverting a tet; "
+                "use a smaller edge_length_fac or epsilon"
+            )
+        tv, tt, chosen[j] = inserted
     bverts = np.unique(boundary_faces(tt))
     rest_b = np.setdiff1d(bverts, chosen)  # splitting can expose vertices: put them on the cage too
     if len(rest_b):
@@ -297,6 +379,8 @@ def embed_cage_vertices(tet_vertices, tets, cage: Cage, *, _diag=None) -> tuple[
         if sliver.any() and len(np.unique(tt[~sliver])) == len(tv):
             tt = tt[~sliver]
         tv, n_bad = _repair_inverted(tv, tt, movable, min_volume)
+        if n_bad:
+            tv, n_bad = _untangle(tv, tt, movable, min_volume)
         if not n_bad:
             break
     if n_bad:
