@@ -4,7 +4,7 @@
 Solved exactly by the primal-dual active-set method (Hintermüller, Ito, Kunisch 2002: a
 semismooth Newton method on the projection residual `x - clip(x - D^{-1}(Qx + q), lo, hi)`),
 warm-started from the unconstrained solution. Each step solves the reduced system on the
-inactive set, either directly or, when the active set is the smaller one, in Schur-complement
+inactive set by the cheapest of a dense or sparse factorization of it and the Schur-complement
 form through one factorization of the whole free block (`_ReducedSolver`).
 """
 
@@ -37,11 +37,12 @@ class _ReducedSolver:
     A step with inactive set `I` and active set `A` (`x_A` fixed) solves `Q_II x_I = -(q_I + Q_IA x_A)`.
     With `Z = Q^{-1}` that is also the Schur-complement form of the KKT system: `x = -Z (q + E_A mu)`
     with `Z_AA mu = -(x_A + (Z q)_A)`, which costs `O(|A|^3 + n |A|)` given the columns `Z[:, A]`.
-    Each step takes the cheaper side: a factorization of `Q_II` when `|I| <= |A|`, otherwise the
-    Schur form. `Z` is the dense inverse for `n <= dense_limit`; above, its columns are solved from
-    one sparse LU of `Q` on demand and cached (up to `cache_bytes`), since the active sets of
-    successive steps and of different handles overlap: a BBW step then costs a few solves instead of
-    a factorization of the (nearly full) inactive block.
+    `Z` is the dense inverse for `n <= dense_limit`; each step then takes the route of least
+    estimated cost (`_step_costs`): a dense Cholesky factorization of `Q_II`, a sparse one, or the
+    Schur form. Above `dense_limit`, the Schur form's columns of `Z` are solved from one sparse LU
+    of `Q` on demand and cached (up to `cache_bytes`), since the active sets of successive steps and
+    of different handles overlap: a BBW step then costs a few solves instead of a factorization of
+    the (nearly full) inactive block; a step whose active set is the smaller side factors `Q_II`.
     """
 
     def __init__(self, Q, *, dense_limit: int = 6000, cache_bytes: float = 1e9):
@@ -50,7 +51,7 @@ class _ReducedSolver:
         self.dense = n <= dense_limit
         if self.dense:
             self.Q = self.Qs.toarray()
-            self.Z = _chol_solve(self.Q.copy(), np.eye(n)) if n else np.zeros((0, 0))
+            self.Z = _spd_inverse(self.Q) if n else np.zeros((0, 0))
         else:
             self.lu = _factor(self.Qs)
             self._capacity = max(1, min(n, int(cache_bytes // (8 * max(n, 1)))))
@@ -82,9 +83,14 @@ class _ReducedSolver:
 
     def solve(self, q, I, A, x_A, Zq):
         """`x_I` of the step (see the class docstring); `Zq = Z q`."""
-        if len(I) <= len(A) or not (self.dense or self._ensure_columns(A)):
+        if self.dense:
+            dense, sparse, schur = _step_costs(len(I), len(A), self.n)
+            route = "schur" if len(A) and schur < min(dense, sparse) else "dense" if dense <= sparse else "sparse"
+        else:
+            route = "sparse" if len(I) <= len(A) or not self._ensure_columns(A) else "schur"
+        if route != "schur":
             rhs = -(q[I] + self.Qs[I][:, A] @ x_A)
-            if self.dense:
+            if route == "dense":
                 return _chol_solve(self.Q[np.ix_(I, I)], rhs)
             return _factor(self.Qs[I][:, I]).solve(rhs)
         if self.dense:
@@ -105,6 +111,28 @@ class _ReducedSolver:
         q[I] = -b
         Zq = self.apply_inverse(q) if len(I) > len(A) else None
         return self.solve(q, I, A, np.zeros(len(A)), Zq)
+
+
+def _step_costs(n_inactive, n_active, n):
+    """Estimated seconds of one active-set step by each route (one core; fitted on BBW
+    bi-Laplacians of tet meshes, where a sparse factorization of `Q_II` costs about `|I|^2`):
+    dense Cholesky of `Q_II`, sparse LU of `Q_II`, and the Schur form (a dense Cholesky of
+    `Z_AA` plus a pass over `Z`)."""
+    return 3e-11 * n_inactive**3, 1e-8 * n_inactive**2 + 1e-4, 3e-11 * n_active**3 + 1e-9 * n**2
+
+
+def _spd_inverse(A):
+    """Inverse of a symmetric positive definite matrix (Cholesky factor, then LAPACK `potri`:
+    a third of the work of solving against the identity)."""
+    from scipy.linalg import lapack
+
+    c, info = lapack.dpotrf(A, lower=False, clean=True)
+    if info == 0:
+        c, info = lapack.dpotri(c, lower=False)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the matrix is not positive definite (LAPACK info {info})")
+    upper = np.triu(c)
+    return upper + np.triu(upper, 1).T
 
 
 def _chol_solve(A, b):

@@ -13,7 +13,7 @@ from .._registry import Method, MethodProperties, Option, choice, real, register
 from ._boundary import DEFAULT_BOUNDARY_TOL, boundary_conditions, check_boundary_covered, conform_embedding
 from ._errors import EmbeddingError
 from ._locate import locate
-from ._tetrahedralize import _insert_point, tetrahedralize
+from ._tetrahedralize import _split_at, tetrahedralize
 
 
 def prepare_embedding(
@@ -52,7 +52,7 @@ def prepare_embedding(
                 lam = np.zeros((1, 4))
             if lam.min() <= 1e-9:
                 raise EmbeddingError(f"handle {h.tolist()} is not strictly inside the embedding")
-            V, T, q = _insert_point(V, T, h)
+            V, T, q = _split_at(V, T, h)
             ids.append(q)
         handle_ids = np.asarray(ids, dtype=np.int64)
     bi, bv = boundary_conditions(V, T, cage, rel_tol=rel_tol)
