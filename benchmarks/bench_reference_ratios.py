@@ -7,10 +7,12 @@ directly vs jitted vs `bind`, MVC bind peak memory, and PMVC's direction count v
    to QMVC bind on the same cage and points (CageModeler's ratio on a 34-quad cage: 2.8x).
 2. `cagejax.coordinates.mvc(points, V, T)` called directly (it compiles itself), under an
    outer `jax.jit`, and through `bind`, on points inside the Spot cage (26k points; --smoke 2k).
-3. MVC bind peak memory in a fresh subprocess: peak resident memory during the bind (sampled
-   every 2 ms) above the resident memory after import, and above that after a warm-up bind that
-   compiles, with the size of the weights and of one chunk of output for comparison;
-   `tracemalloc` gives the host (NumPy) part. Linux only (`/proc/self/statm`).
+3. MVC bind peak memory for 8k (one chunk), 26k and 104k points, each in a fresh process:
+   peak resident memory during the bind (sampled every 2 ms) above the resident memory after
+   import and after a warm-up bind of one chunk of other points (which compiles the chunk). The
+   peak above the warm-up minus the weights is what the bind needs besides its result: the same
+   for every size when memory is bounded by the weights plus a chunk. Linux only
+   (`/proc/self/statm`).
 4. PMVC for 384, 1536 and 3456 directions: bind time as a multiple of MVC's, reproduction
    error `max |W C - x| / diag`, the smallest weight, the discretization error (largest
    difference to PMVC with 4x the largest count) and the largest difference to MVC (where MVC
@@ -97,14 +99,14 @@ def mvc_call_modes(cj, points, cage, repeat):
 
 
 _MEMORY_CHILD = r"""
-import json, sys, threading, time, tracemalloc
+import json, sys, threading, time
 import numpy as np
 import jax
 jax.config.update("jax_enable_x64", sys.argv[2] == "float64")
 sys.path.insert(0, sys.argv[3])
 import cagejax as cj
 data = np.load(sys.argv[1])
-points, cage = data["points"], cj.Cage(data["vertices"], data["triangles"])
+points, cage = data["points"][: int(sys.argv[4])], cj.Cage(data["vertices"], data["triangles"])
 
 def rss():  # current resident memory (MB), not the process's all-time peak
     with open("/proc/self/statm") as f:
@@ -117,41 +119,44 @@ def sample(stop):
         time.sleep(0.002)
 
 after_import = rss()
-cj.bind(points[:8192], cage, method="mvc")  # compile the chunk once
+jax.block_until_ready(cj.bind(data["warmup"], cage, method="mvc").weights)  # compiles the chunk
 warm = rss()
 stop = threading.Event()
 thread = threading.Thread(target=sample, args=(stop,), daemon=True)
 thread.start()
-tracemalloc.start()
 w = cj.bind(points, cage, method="mvc").weights
 jax.block_until_ready(w)
-host_peak = tracemalloc.get_traced_memory()[1] / 2**20
 stop.set()
 thread.join()
 print(json.dumps({"after_import": after_import, "warm": warm, "peak": max(peak[0], rss()),
-                  "host_peak": host_peak, "weights": w.nbytes / 2**20}))
+                  "weights": w.nbytes / 2**20}))
 """
 
 
-def mvc_bind_memory(points, cage, dtype_name):
+def mvc_bind_memory(points, cage, dtype_name, sizes):
+    """Peak memory of an MVC bind of `n` points for each `n` in `sizes`, each in a fresh process
+    after the same warm-up (one default chunk of other points, which compiles the chunk)."""
     import tempfile
 
+    from cagejax._binding import DEFAULT_CHUNK_SIZE
+
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "input.npz")
-        np.savez(path, points=points, vertices=np.asarray(cage.vertices),
+        warmup = points[::-1][: min(len(points), DEFAULT_CHUNK_SIZE)]
+        np.savez(path, points=points, warmup=warmup, vertices=np.asarray(cage.vertices),
                  triangles=np.asarray(cage.triangles))  # fmt: skip
-        root = str(Path(__file__).resolve().parents[1])
-        out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, path, dtype_name, root],
-                             capture_output=True, text=True, check=True)  # fmt: skip
-    m = json.loads(out.stdout.strip().splitlines()[-1])
-    chunk_mb = 8192 * cage.n_vertices * np.dtype(dtype_name).itemsize / 2**20
-    return [{
-        "points": len(points), "cage_vertices": cage.n_vertices,
-        "weights_MB": m["weights"], "chunk_MB": chunk_mb,
-        "peak_above_import_MB": m["peak"] - m["after_import"],
-        "peak_above_warm_MB": m["peak"] - m["warm"],
-        "host_tracemalloc_MB": m["host_peak"],
-    }]  # fmt: skip
+        for n in sizes:
+            out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, path, dtype_name, str(_ROOT), str(n)],
+                                 capture_output=True, text=True, check=True)  # fmt: skip
+            m = json.loads(out.stdout.strip().splitlines()[-1])
+            rows.append({
+                "points": n, "chunks": -(-n // DEFAULT_CHUNK_SIZE), "weights_MB": m["weights"],
+                "peak_above_import_MB": m["peak"] - m["after_import"],
+                "peak_above_warm_MB": m["peak"] - m["warm"],
+                "above_warm_minus_weights_MB": m["peak"] - m["warm"] - m["weights"],
+            })  # fmt: skip
+    return rows
 
 
 def pmvc_directions(cj, points, cage, repeat, counts):
@@ -197,8 +202,10 @@ def main(argv=None):
     big = _inside_points(cj, spot_cage, n_big, rng).astype(dtype)
     print_table(mvc_call_modes(cj, big, spot_cage, repeat))
 
-    print("\nMVC bind peak memory (fresh subprocess)")
-    print_table(mvc_bind_memory(big, spot_cage, np.dtype(dtype).name))
+    print("\nMVC bind peak memory (a fresh process per size, same warm-up)")
+    sizes = (256, 1024) if args.smoke else (8192, 26000, 104000)
+    memory_points = _inside_points(cj, spot_cage, max(sizes), np.random.default_rng(2)).astype(dtype)
+    print_table(mvc_bind_memory(memory_points, spot_cage, np.dtype(dtype).name, sizes))
 
     print("\nPMVC directions vs MVC (points of the Spot model, inside its cage)")
     n_pmvc = 32 if args.smoke else 512
