@@ -287,8 +287,9 @@ def _insert_point(tv, tt, p, fixed, snap=0.1):
     fTetWild's surface), the closest point of the mesh boundary is split in, with barycentrics
     below `snap` on its boundary face rounded to zero (so that it lands on a face, an edge or a
     vertex without creating slivers), and that new vertex is then moved out to `p`. Only the
-    boundary changes: no interior vertex is exposed. Returns `None` if the move would invert a
-    tet (the caller reports it) or the boundary vertex to reuse is already `fixed`.
+    boundary changes: no interior vertex is exposed. Returns `None` (the caller reports it) if
+    `p` is farther outside than the longest edge of that boundary face, or the boundary vertex to
+    reuse is already `fixed`.
     """
     import igl
 
@@ -296,8 +297,10 @@ def _insert_point(tv, tt, p, fixed, snap=0.1):
     if inside is not None:
         return inside
     faces = boundary_faces(tt)
-    _, f, closest = igl.point_mesh_squared_distance(p[None, :], tv, faces)
+    sq, f, closest = igl.point_mesh_squared_distance(p[None, :], tv, faces)
     corners = tv[faces[f[0]]]
+    if np.sqrt(sq[0]) > np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1).max():
+        return None
     bary = np.asarray(igl.barycentric_coordinates(closest, corners[0:1], corners[1:2], corners[2:3]))[0]
     for threshold in (snap, 1e-3 * snap):  # a fixed vertex (near-duplicate cage vertices) is not reused
         rounded = np.where(bary < threshold, 0.0, bary)
@@ -359,8 +362,8 @@ def embed_cage_vertices(tet_vertices, tets, cage: Cage, *, _diag=None) -> tuple[
         inserted = _insert_point(tv, tt, cage_v[j], fixed)
         if inserted is None:
             raise EmbeddingError(
-                f"cage vertex {j} cannot be added to the tet mesh without inverting a tet; "
-                "use a smaller edge_length_fac or epsilon"
+                f"cage vertex {j} cannot be added to the tet mesh (it is far outside it, or next to "
+                "another cage vertex only); use a smaller edge_length_fac or epsilon"
             )
         tv, tt, chosen[j] = inserted
     bverts = np.unique(boundary_faces(tt))
