@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._errors import OptionError, SolverError
+from ._interrupt import checkpoint
 from ._progress import progress_bar
 
 META_FILE = "binding.json"
@@ -102,6 +103,7 @@ class _FolderWriter:
         return _RowWriter(self.tmp / f"{name}.npy", tuple(shape), dtype)
 
     def commit(self, meta: dict) -> Path:
+        checkpoint()  # a swallowed Ctrl-C: the old folder stays (the caller aborts this one)
         meta = _meta({**meta, "arrays": self.arrays})
         with open(self.tmp / META_FILE, "w") as f:
             json.dump(meta, f, indent=1)

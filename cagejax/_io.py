@@ -15,6 +15,7 @@ import numpy as np
 
 from ._cage import Cage, CageError, orient_faces
 from ._errors import CagejaxError
+from ._interrupt import checkpoint
 
 
 class MeshFormatError(CagejaxError):
@@ -65,6 +66,7 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     tmp = Path(tmp)
     try:
         yield tmp
+        checkpoint()  # a Ctrl-C that something swallowed during the work: keep the old file
         mask = os.umask(0)
         os.umask(mask)
         os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes it private; give it the usual permissions

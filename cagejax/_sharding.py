@@ -22,6 +22,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ._errors import OptionError, SolverError
+from ._interrupt import checkpoint
 from ._progress import progress_bar
 
 POINTS = "points"
@@ -205,6 +206,7 @@ def bind_pointwise(method, points, cage, options: dict, chunk_size: int, progres
     buffers = None
     bar = progress_bar(n, progress, f"bind {method.name} on {d} device(s)", unit="pt")
     for step in range(steps):
+        checkpoint()
         out = chunk_fn(step_points(step), cage_r)
         if buffers is None:  # the output buffers, split like the points, allocated on the devices
             shapes = tuple(

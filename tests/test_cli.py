@@ -240,6 +240,23 @@ def _assert_interrupted(script, existing, timeout=None):
     assert existing.read_bytes() == b"precious bytes"
 
 
+def test_cli_interrupt_swallowed_by_library_code_still_keeps_the_output(files, existing):
+    # a real SIGINT that lands in a bare `except:` (as in some optional-import guards) is gone
+    # for Python, but the command line latched it: the bind runs, the save does not happen
+    script = (
+        "import os, signal, sys, time, cagejax\n"
+        "real_load = cagejax.load_mesh\n"
+        "def load_mesh(*a, **k):\n"
+        "    try:\n        os.kill(os.getpid(), signal.SIGINT)\n        time.sleep(1.0)\n"
+        "    except:  # noqa: E722\n        pass\n"
+        "    return real_load(*a, **k)\n"
+        "cagejax.load_mesh = load_mesh\n"
+        "from cagejax.cli import main\n"
+        f"sys.exit(main(['bind', {str(files / 'spot.obj')!r}, {str(files / 'cage.obj')!r}, '-o', {str(existing)!r}]))\n"
+    )
+    _assert_interrupted(script, existing)
+
+
 def test_cli_interrupt_prints_one_line_and_exits_130(files, existing):
     script = (
         "import sys, cagejax, cagejax.cli._core as core\n"

@@ -99,8 +99,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    from .._interrupt import latching_sigint
+
     try:
-        return _run(args, command=argv is None)
+        with latching_sigint():  # an interrupt swallowed by library code still stops the save
+            return _run(args, command=argv is None)
     except KeyboardInterrupt:  # also while JAX is imported, before the work starts
         print(f"cagejax {args.command}: interrupted", file=sys.stderr)
         if argv is None:  # a command: leave now, not through a shutdown racing JAX's running threads

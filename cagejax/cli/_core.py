@@ -51,12 +51,14 @@ def _load_rest(args):
 
 def _bind(args, mesh, cage, options):
     from .. import bind
+    from .._interrupt import checkpoint
 
     start = time.perf_counter()
     binding = bind(
         mesh.vertices, cage, method=args.method, progress=False if args.no_progress else None, **options
     )
     binding.weights.block_until_ready()
+    checkpoint()  # an interrupt that library code swallowed during the bind
     elapsed = time.perf_counter() - start
     print(
         f"bound {mesh.vertices.shape[0]} points to a {cage.n_vertices}-vertex cage with "
