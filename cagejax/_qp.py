@@ -5,10 +5,17 @@ Solved exactly by the primal-dual active-set method (Hintermüller, Ito, Kunisch
 semismooth Newton method on the projection residual `x - clip(x - D^{-1}(Qx + q), lo, hi)`),
 warm-started from the unconstrained solution. Each step solves the reduced system on the
 inactive set by the cheapest of a dense or sparse factorization of it and the Schur-complement
-form through one factorization of the whole free block (`_ReducedSolver`).
+form through one factorization of the whole free block (`_ReducedSolver`). The columns are
+independent and are solved on several threads (one BLAS thread each), like `igl.bbw`'s loop
+over the handles.
 """
 
 from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +24,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ._errors import SolverError
+from ._errors import OptionError, SolverError
 from ._host_solve import host_solve
 from ._progress import progress_bar
 from .embedding import lu_solve_columns
@@ -40,8 +47,9 @@ class _ReducedSolver:
     `Z` is the dense inverse for `n <= dense_limit`; each step then takes the route of least
     estimated cost (`_step_costs`): a dense Cholesky factorization of `Q_II`, a sparse one, or the
     Schur form. Above `dense_limit`, the Schur form's columns of `Z` are solved from one sparse LU
-    of `Q` on demand and cached (up to `cache_bytes`), since the active sets of successive steps and
-    of different handles overlap: a BBW step then costs a few solves instead of a factorization of
+    of `Q` on demand and cached (up to `cache_bytes`, split between the threads that solve
+    columns, each with its own cache), since the active sets of successive steps and of different
+    handles overlap: a BBW step then costs a few solves instead of a factorization of
     the (nearly full) inactive block; a step whose active set is the smaller side factors `Q_II`.
     """
 
@@ -54,32 +62,21 @@ class _ReducedSolver:
             self.Z = _spd_inverse(self.Q) if n else np.zeros((0, 0))
         else:
             self.lu = _factor(self.Qs)
-            self._capacity = max(1, min(n, int(cache_bytes // (8 * max(n, 1)))))
-            self._cols = np.empty((n, self._capacity))
-            self._slot = np.full(n, -1, dtype=np.int64)
-            self._used = 0
+            self.cache_bytes = float(cache_bytes)
+            self.threads = 1  # column threads sharing `cache_bytes` (set by `BoxQP.solve`)
+            self._local = threading.local()
 
     def apply_inverse(self, b):
         """`Z b` for `b (n,)`."""
         return self.Z @ b if self.dense else self.lu.solve(np.ascontiguousarray(b, dtype=np.float64))
 
-    def _ensure_columns(self, A) -> bool:
-        """Solve and cache the missing columns `Z[:, A]` (sparse mode); False if they do not fit."""
-        missing = A[self._slot[A] < 0]
-        if self._used + len(missing) > self._capacity:  # full: start over with this step's columns
-            if len(A) > self._capacity:
-                return False
-            self._slot[:] = -1
-            self._used = 0
-            missing = A
-        e = np.zeros(self.n)
-        for i in missing:
-            e[i] = 1.0
-            self._cols[:, self._used] = self.lu.solve(e)
-            e[i] = 0.0
-            self._slot[i] = self._used
-            self._used += 1
-        return True
+    def _cache(self) -> _ColumnCache:
+        """This thread's cache of columns of `Z` (sparse mode; the LU factors are shared)."""
+        cache = getattr(self._local, "cache", None)
+        if cache is None:
+            capacity = max(1, min(self.n, int(self.cache_bytes // (8 * max(self.n, 1) * self.threads))))
+            cache = self._local.cache = _ColumnCache(self.n, capacity)
+        return cache
 
     def solve(self, q, I, A, x_A, Zq):
         """`x_I` of the step (see the class docstring); `Zq = Z q`."""
@@ -87,7 +84,8 @@ class _ReducedSolver:
             dense, sparse, schur = _step_costs(len(I), len(A), self.n)
             route = "schur" if len(A) and schur < min(dense, sparse) else "dense" if dense <= sparse else "sparse"
         else:
-            route = "sparse" if len(I) <= len(A) or not self._ensure_columns(A) else "schur"
+            cache = self._cache()
+            route = "sparse" if len(I) <= len(A) or not cache.ensure(A, self.lu) else "schur"
         if route != "schur":
             rhs = -(q[I] + self.Qs[I][:, A] @ x_A)
             if route == "dense":
@@ -98,11 +96,11 @@ class _ReducedSolver:
             e = np.zeros(self.n)
             e[A] = mu
             return -(Zq + self.Z @ e)[I]  # one pass over Z instead of gathering Z[:, A]
-        slots = self._slot[A]
-        mu = _chol_solve(self._cols[np.ix_(A, slots)], -(x_A + Zq[A]))
-        e = np.zeros(self._used)
+        slots = cache.slot[A]
+        mu = _chol_solve(cache.cols[np.ix_(A, slots)], -(x_A + Zq[A]))
+        e = np.zeros(cache.used)
         e[slots] = mu
-        return -(Zq + self._cols[:, : self._used] @ e)[I]
+        return -(Zq + cache.cols[:, : cache.used] @ e)[I]
 
     def solve_inactive(self, I, b):
         """`y = Q_II^{-1} b` (the adjoint's solve), by the same two routes."""
@@ -111,6 +109,33 @@ class _ReducedSolver:
         q[I] = -b
         Zq = self.apply_inverse(q) if len(I) > len(A) else None
         return self.solve(q, I, A, np.zeros(len(A)), Zq)
+
+
+class _ColumnCache:
+    """Columns `Z[:, i] = Q^{-1} e_i` solved from a sparse LU on demand, up to `capacity`."""
+
+    def __init__(self, n: int, capacity: int):
+        self.n, self.capacity, self.used = n, capacity, 0
+        self.cols = np.empty((n, capacity))
+        self.slot = np.full(n, -1, dtype=np.int64)
+
+    def ensure(self, A, lu) -> bool:
+        """Solve and cache the missing columns of `A`; False if they do not fit."""
+        missing = A[self.slot[A] < 0]
+        if self.used + len(missing) > self.capacity:  # full: start over with this step's columns
+            if len(A) > self.capacity:
+                return False
+            self.slot[:] = -1
+            self.used = 0
+            missing = A
+        e = np.zeros(self.n)
+        for i in missing:
+            e[i] = 1.0
+            self.cols[:, self.used] = lu.solve(e)
+            e[i] = 0.0
+            self.slot[i] = self.used
+            self.used += 1
+        return True
 
 
 def _step_costs(n_inactive, n_active, n):
@@ -200,7 +225,7 @@ class BoxQP:
     """
 
     def __init__(self, Q, fixed, lo=0.0, hi=1.0, *, max_iter=100, tol=1e-10, dense_limit=6000,
-                 cache_bytes=1e9, reduced=True):
+                 cache_bytes=1e9, reduced=True, workers=None):
         Q = sp.csr_matrix(Q)
         m = Q.shape[0]
         fixed = np.asarray(fixed, dtype=np.int64)
@@ -217,6 +242,16 @@ class BoxQP:
         self.dense_limit, self.cache_bytes, self.use_reduced = int(dense_limit), float(cache_bytes), bool(reduced)
         self._reduced = None
         self._lu_ff = None
+        if workers is not None and (int(workers) != workers or workers < 1):
+            raise OptionError(f"workers must be a positive integer or None, got {workers!r}")
+        self.workers = None if workers is None else int(workers)
+
+    def _n_workers(self, k: int) -> int:
+        """Threads for `k` columns: `workers`, or the CPUs this process may use."""
+        n = self.workers
+        if n is None:
+            n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        return max(1, min(n, k))
 
     @property
     def reduced(self) -> _ReducedSolver:
@@ -248,21 +283,28 @@ class BoxQP:
         reduced = self.reduced if self.use_reduced else None
         q_all = np.asarray(self.Q_fb @ g)
         x0 = self.unconstrained(g)
+
+        def column(j):
+            return box_qp_column(self.Q_ff, q_all[:, j], self.lo, self.hi, x0[:, j], max_iter=self.max_iter,
+                                 reduced=reduced, Zq=-x0[:, j])  # fmt: skip
+
         self.iterations = []
         bar = progress_bar(k, progress, "box QP", unit="column")
-        for j in range(k):
-            x, act, it, viol = box_qp_column(self.Q_ff, q_all[:, j], self.lo, self.hi, x0[:, j],
-                                             max_iter=self.max_iter, reduced=reduced, Zq=-x0[:, j])  # fmt: skip
-            if viol > self.tol:
-                raise QPError(
-                    f"box QP column {j} did not converge in {self.max_iter} active-set steps "
-                    f"(KKT violation {viol:.3g})"
-                )
-            self.iterations.append(it)
-            w[self.f, j] = np.clip(x, self.lo, self.hi)  # round-off of the inactive solve
-            inactive[self.f, j] = act
-            if bar is not None:
-                bar.update(1)
+        n_workers = self._n_workers(k)
+        if reduced is not None and not reduced.dense:
+            reduced.threads = n_workers  # each thread caches its own columns, within cache_bytes
+        with _column_threads(n_workers) as pool:
+            for j, (x, act, it, viol) in enumerate(pool.map(column, range(k))):
+                if viol > self.tol:
+                    raise QPError(
+                        f"box QP column {j} did not converge in {self.max_iter} active-set steps "
+                        f"(KKT violation {viol:.3g})"
+                    )
+                self.iterations.append(it)
+                w[self.f, j] = np.clip(x, self.lo, self.hi)  # round-off of the inactive solve
+                inactive[self.f, j] = act
+                if bar is not None:
+                    bar.update(1)
         if bar is not None:
             bar.close()
         return w, inactive
@@ -272,16 +314,44 @@ class BoxQP:
         KKT system with the active set frozen: `dw_I = -Q_II^{-1} Q_IB dg`, `dw_A = 0`)."""
         r = np.asarray(r, dtype=np.float64)
         out = r[self.b].copy()
-        for j in range(r.shape[1]):
+
+        def column(j):
             I = np.flatnonzero(inactive[self.f, j])
             if len(I) == 0:
-                continue
+                return np.zeros(len(self.b))
             if self.use_reduced:
                 y = self.reduced.solve_inactive(I, r[self.f[I], j])
             else:
                 y = _factor(self.Q_ff[I][:, I]).solve(r[self.f[I], j])
-            out[:, j] -= self.Q_fb[I].T @ y
+            return self.Q_fb[I].T @ y
+
+        k = r.shape[1]
+        with _column_threads(self._n_workers(k)) as pool:
+            for j, dg in enumerate(pool.map(column, range(k))):
+                out[:, j] -= dg
         return out
+
+
+@contextmanager
+def _column_threads(n_workers: int):
+    """A pool of `n_workers` threads for the columns, with one BLAS thread (`_one_blas_thread`);
+    on leaving, columns not started are cancelled (after an error or a Ctrl-C)."""
+    with _one_blas_thread():
+        pool = ThreadPoolExecutor(n_workers)
+        try:
+            yield pool
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _one_blas_thread():
+    """BLAS limited to one thread while the columns run (on `workers` threads): the reduced
+    systems (hundreds to a few thousand unknowns) gain little from BLAS threads, which compete
+    with the column threads and, on a busy machine, spin; each column's result is then the same
+    whatever the number of workers."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def box_qp_solve(problem: BoxQP, boundary_values, progress: bool | None = False):

@@ -10,6 +10,7 @@ from jax.test_util import check_grads
 import cagejax as cj
 from cagejax import embedding as emb
 from cagejax import shapes
+from cagejax._errors import OptionError
 from cagejax._qp import BoxQP, QPError, box_qp_column
 from cagejax.coordinates import bbw
 from cagejax.coordinates._bbw import bbw_mesh_weights, bbw_problem, bilaplacian
@@ -29,6 +30,13 @@ def test_matches_libigl_bbw(name):
     for kwargs in ({"dense_limit": 0}, {"dense_limit": 0, "cache_bytes": 8 * len(V) * 5}, {"reduced": False}):
         W_other, _ = BoxQP(Q, bi, **kwargs).solve(bv)
         np.testing.assert_allclose(W_other, W, atol=1e-9, err_msg=str(kwargs))
+        # the columns run on threads with one BLAS thread each; in the sparse mode each thread caches
+        # its own columns of Q^-1, so only the order of a sum can change
+        one, _ = BoxQP(Q, bi, workers=1, **kwargs).solve(bv)
+        three, _ = BoxQP(Q, bi, workers=3, **kwargs).solve(bv)
+        np.testing.assert_allclose(three, one, atol=1e-14, rtol=0, err_msg=str(kwargs))
+    # with a dense inverse, the same bits whatever the number of threads
+    np.testing.assert_array_equal(BoxQP(Q, bi, workers=3).solve(bv)[0], BoxQP(Q, bi, workers=1).solve(bv)[0])
 
 
 def test_bilaplacian_matches_libigl_k2():
@@ -166,6 +174,8 @@ def test_errors():
     with pytest.raises(QPError, match="did not converge"):
         V, T, bi, bv = prepared("cube")
         BoxQP(bilaplacian(V, T), bi, max_iter=1, tol=1e-30).solve(bv)
+    with pytest.raises(OptionError, match="workers"):
+        BoxQP(bilaplacian(V, T), bi, workers=0)
 
 
 @pytest.mark.slow

@@ -24,6 +24,8 @@ from .._lbs import lbs_pose_translations
 from .._qp import BoxQP, box_qp_solve
 from .._registry import Option, positive_int
 
+WORKERS = Option(None, int, lambda v: v >= 1, ">= 1 (threads over the handles' QPs; none: one per CPU)")
+
 
 def bilaplacian(tet_vertices, tets) -> sp.csr_matrix:
     """`Q = L M^{-1} L` with the cotangent Laplacian and the lumped (barycentric) mass matrix
@@ -33,17 +35,17 @@ def bilaplacian(tet_vertices, tets) -> sp.csr_matrix:
     return (L @ sp.diags(1.0 / M.diagonal()) @ L).tocsr()
 
 
-def bbw_problem(tet_vertices, tets, boundary_indices, *, max_iter: int = 100) -> BoxQP:
+def bbw_problem(tet_vertices, tets, boundary_indices, *, max_iter: int = 100, workers: int | None = None) -> BoxQP:
     """The BBW quadratic program on a tet mesh, ready to solve for any boundary values."""
-    return BoxQP(bilaplacian(tet_vertices, tets), boundary_indices, 0.0, 1.0, max_iter=max_iter)
+    return BoxQP(bilaplacian(tet_vertices, tets), boundary_indices, 0.0, 1.0, max_iter=max_iter, workers=workers)
 
 
 def bbw_mesh_weights(tet_vertices, tets, boundary_indices, boundary_values, *, max_iter: int = 100,
-                     progress: bool | None = False):
+                     workers: int | None = None, progress: bool | None = False):
     """Bounded biharmonic weights `(m, k)` at the mesh vertices (not normalized), like
     `igl.bbw(V, T, b, bc)`. Differentiable in `boundary_values` by implicit differentiation of
     the KKT conditions with the active set frozen."""
-    problem = bbw_problem(tet_vertices, tets, boundary_indices, max_iter=max_iter)
+    problem = bbw_problem(tet_vertices, tets, boundary_indices, max_iter=max_iter, workers=workers)
     return box_qp_solve(problem, boundary_values, progress)
 
 
@@ -58,6 +60,7 @@ def bbw(
     outside: str = "error",
     normalize: bool = True,
     max_iter: int = 100,
+    workers: int | None = None,
     progress: bool | None = False,
     return_embedding: bool = False,
 ):
@@ -76,13 +79,15 @@ def bbw(
     - `normalize`: divide each row by its sum (CageModeler does; libigl's `bbw` does not), so
       that LBS posing reproduces the rest pose exactly.
     - `max_iter`: active-set steps per handle (libigl's default is 100).
+    - `workers`: threads that solve the handles' QPs (`None`: one per CPU this process may use),
+      each with one BLAS thread; the weights do not depend on it.
     - `progress`: a progress bar over the handles' QPs (`None`: on a terminal).
 
     **Returns:** `(n, c + h)` weights in `[0, 1]`, Lagrange at the cage vertices.
     """
     V, T, bi, bv = emb.prepare_embedding(cage, embedding, handles=handles, edge_length_fac=edge_length_fac,
                                          max_volume=max_volume)  # fmt: skip
-    Wm = bbw_mesh_weights(V, T, bi, bv, max_iter=max_iter, progress=progress)
+    Wm = bbw_mesh_weights(V, T, bi, bv, max_iter=max_iter, workers=workers, progress=progress)
     if normalize:
         Wm = Wm / jnp.sum(Wm, axis=1, keepdims=True)
     W = emb.interpolate(np.asarray(points), V, T, Wm, outside=outside)
@@ -134,7 +139,7 @@ emb.register_embedding_method(
     reference="Jacobson, Baran, Popović, Sorkine 2011",
     compute=_compute,
     options={**emb.EMBEDDING_OPTIONS, "handles": emb.HANDLES, "normalize": Option(True, bool),
-             "max_iter": positive_int(100)},  # fmt: skip
+             "max_iter": positive_int(100), "workers": WORKERS},  # fmt: skip
     linear_precision=False,
     progress=True,
     pose=bbw_pose,
