@@ -49,8 +49,8 @@ class _ReducedSolver:
     Schur form. Above `dense_limit`, the Schur form's columns of `Z` are solved from one sparse LU
     of `Q` on demand and cached (up to `cache_bytes`, split between the threads that solve
     columns, each with its own cache), since the active sets of successive steps and of different
-    handles overlap: a BBW step then costs a few solves instead of a factorization of
-    the (nearly full) inactive block; a step whose active set is the smaller side factors `Q_II`.
+    handles overlap; each step takes the cheaper (`_sparse_step_costs`) of that Schur form and a
+    sparse factorization of `Q_II`.
     """
 
     def __init__(self, Q, *, dense_limit: int = 6000, cache_bytes: float = 1e9):
@@ -85,7 +85,8 @@ class _ReducedSolver:
             route = "schur" if len(A) and schur < min(dense, sparse) else "dense" if dense <= sparse else "sparse"
         else:
             cache = self._cache()
-            route = "sparse" if len(I) <= len(A) or not cache.ensure(A, self.lu) else "schur"
+            sparse, schur = _sparse_step_costs(len(I), len(A), self.n, self.lu.nnz, cache.n_missing(A), cache.used)
+            route = "schur" if len(A) and schur < sparse and cache.ensure(A, self.lu) else "sparse"
         if route != "schur":
             rhs = -(q[I] + self.Qs[I][:, A] @ x_A)
             if route == "dense":
@@ -119,6 +120,9 @@ class _ColumnCache:
         self.cols = np.empty((n, capacity))
         self.slot = np.full(n, -1, dtype=np.int64)
 
+    def n_missing(self, A) -> int:
+        return int(np.count_nonzero(self.slot[A] < 0))
+
     def ensure(self, A, lu) -> bool:
         """Solve and cache the missing columns of `A`; False if they do not fit."""
         missing = A[self.slot[A] < 0]
@@ -144,6 +148,18 @@ def _step_costs(n_inactive, n_active, n):
     dense Cholesky of `Q_II`, sparse LU of `Q_II`, and the Schur form (a dense Cholesky of
     `Z_AA` plus a pass over `Z`)."""
     return 3e-11 * n_inactive**3, 1e-8 * n_inactive**2 + 1e-4, 3e-11 * n_active**3 + 1e-9 * n**2
+
+
+def _sparse_step_costs(n_inactive, n_active, n, lu_nnz, n_missing, n_cached):
+    """Estimated seconds of one step above `dense_limit` (one core; fitted like `_step_costs`, on
+    Spot meshes of 2-11k free vertices): a sparse LU of `Q_II`, from that of `Q` (whose time grows
+    like `nnz(L + U)^1.17`) scaled by `(|I| / n)^2.5`; and the Schur form: a solve of `Q` per
+    missing column of `Z` (`2 nnz(L + U)` flops), a dense Cholesky factorization of `Z_AA` and a
+    pass over the cached columns."""
+    full = 1.4e-7 * lu_nnz * (lu_nnz / 1e6) ** 0.17
+    sparse = full * (n_inactive / n) ** 2.5 + 1e-4
+    schur = 2e-9 * lu_nnz * n_missing + 3e-11 * n_active**3 + 1e-9 * n * (n_cached + n_missing)
+    return sparse, schur
 
 
 def _spd_inverse(A):
