@@ -93,10 +93,9 @@ class _ReducedSolver:
                 return _chol_solve(self.Q[np.ix_(I, I)], rhs)
             return _factor(self.Qs[I][:, I]).solve(rhs)
         if self.dense:
-            mu = _chol_solve(self.Z[np.ix_(A, A)], -(x_A + Zq[A]))
-            e = np.zeros(self.n)
-            e[A] = mu
-            return -(Zq + self.Z @ e)[I]  # one pass over Z instead of gathering Z[:, A]
+            Z_A = self.Z[A]  # rows A = columns A (Z is symmetric): |A| contiguous rows, not all of Z
+            mu = _chol_solve(Z_A[:, A], -(x_A + Zq[A]))
+            return -(Zq + mu @ Z_A)[I]
         slots = cache.slot[A]
         mu = _chol_solve(cache.cols[np.ix_(A, slots)], -(x_A + Zq[A]))
         e = np.zeros(cache.used)
@@ -146,7 +145,7 @@ def _step_costs(n_inactive, n_active, n):
     """Estimated seconds of one active-set step by each route (one core; fitted on BBW
     bi-Laplacians of tet meshes, where a sparse factorization of `Q_II` costs about `|I|^2`):
     dense Cholesky of `Q_II`, sparse LU of `Q_II`, and the Schur form (a dense Cholesky of
-    `Z_AA` plus a pass over `Z`)."""
+    `Z_AA` plus a pass over its rows `A`, bounded by a pass over `Z`)."""
     return 3e-11 * n_inactive**3, 1e-8 * n_inactive**2 + 1e-4, 3e-11 * n_active**3 + 1e-9 * n**2
 
 
@@ -272,14 +271,16 @@ class BoxQP:
     @property
     def reduced(self) -> _ReducedSolver:
         if self._reduced is None:
-            self._reduced = _ReducedSolver(self.Q_ff, dense_limit=self.dense_limit, cache_bytes=self.cache_bytes)
+            with _one_blas_thread():
+                self._reduced = _ReducedSolver(self.Q_ff, dense_limit=self.dense_limit, cache_bytes=self.cache_bytes)
         return self._reduced
 
     def unconstrained(self, g):
         """`w_F = -Q_FF^{-1} Q_FB g`: the warm start (biharmonic weights without bounds)."""
         rhs = -np.asarray(self.Q_fb @ g)
         if self.use_reduced and self.reduced.dense:
-            return self.reduced.Z @ rhs
+            with _one_blas_thread():
+                return self.reduced.Z @ rhs
         if self.use_reduced:
             return lu_solve_columns(self.reduced.lu, rhs)
         if self._lu_ff is None:
@@ -361,9 +362,11 @@ def _column_threads(n_workers: int):
 
 
 def _one_blas_thread():
-    """BLAS limited to one thread while the columns run (on `workers` threads): the reduced
-    systems (hundreds to a few thousand unknowns) gain little from BLAS threads, which compete
-    with the column threads and, on a busy machine, spin; each column's result is then the same
+    """BLAS limited to one thread for the whole solve, the inverse of `Q_FF` included: the
+    parallelism is over the columns (`workers` threads). The reduced systems (hundreds to a few
+    thousand unknowns) gain little from BLAS threads, which compete with the column threads and,
+    on a busy machine, spin; OpenBLAS left at two threads for the inverse also slowed the
+    single-threaded steps after it by half (measured). Each column's result is then the same
     whatever the number of workers."""
     from threadpoolctl import threadpool_limits
 
