@@ -287,6 +287,22 @@ def test_cli_interrupt_while_jax_imports(files, existing):
     _assert_interrupted(script, existing)
 
 
+def test_cli_interrupt_after_the_tet_mesher(files, existing):
+    # fTetWild resets the process's SIGINT handler to the default; a Ctrl-C after it (here sent the
+    # moment the mesher returns) must still be handled, not terminate the process without a word
+    script = (
+        "import os, signal, sys\n"
+        "import cagejax.embedding._tetrahedralize as tet\n"
+        "real = tet._ftetwild\n"
+        "def meshed(*a, **k):\n    out = real(*a, **k)\n    os.kill(os.getpid(), signal.SIGINT)\n    return out\n"
+        "tet._ftetwild = meshed\n"
+        "from cagejax.cli import main\n"
+        f"sys.exit(main(['bind', {str(files / 'spot.obj')!r}, {str(files / 'cage.obj')!r}, '-o', {str(existing)!r}, "
+        "'-m', 'harmonic', '-O', 'edge_length_fac=0.2', '--no-progress']))\n"
+    )
+    _assert_interrupted(script, existing, timeout=300)
+
+
 @pytest.mark.slow
 def test_cli_sigint_during_work(files, existing):
     # a real SIGINT, sent to the process 3 s into the command (after the imports, so that the

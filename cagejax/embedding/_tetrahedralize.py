@@ -140,29 +140,46 @@ def _ftetwild_module():
     raise EmbeddingError(f"pytetwild's compiled module PyfTetWildWrapper was not found in {spec.origin}")
 
 
+@contextlib.contextmanager
+def _sigint_kept():
+    """fTetWild resets the process's SIGINT handler to the default (terminate at once): Python's
+    handler (a `KeyboardInterrupt`, the command line's latch) is installed again afterwards, so a
+    later Ctrl-C is handled (a message, no temporary file left behind)."""
+    import signal
+    import threading
+
+    handler = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+    try:
+        yield
+    finally:
+        if handler is not None:
+            signal.signal(signal.SIGINT, handler)
+
+
 def _ftetwild(vertices, triangles, *, edge_length_fac, edge_length_abs, epsilon, optimize, simplify, num_threads,
               coarsen):  # fmt: skip
     """fTetWild (Hu et al. 2020) through pytetwild's compiled module, with pytetwild's defaults."""
-    return _ftetwild_module().tetrahedralize_mesh(
-        np.ascontiguousarray(vertices, dtype=np.float64),
-        np.ascontiguousarray(triangles, dtype=np.uint32),
-        optimize,
-        not simplify,  # skip_simplify
-        edge_length_fac,
-        edge_length_abs,
-        epsilon,
-        10.0,  # stop_energy
-        coarsen,
-        num_threads,
-        80,  # num_opt_iter
-        3,  # loglevel (quiet overrides it)
-        True,  # quiet
-        False,  # vtk_ordering
-        False,  # disable_filtering
-        np.empty((0, 3), dtype=np.float64),  # no background sizing field
-        np.empty((0, 4), dtype=np.int32),
-        np.empty(0, dtype=np.float64),
-    )
+    with _sigint_kept():
+        return _ftetwild_module().tetrahedralize_mesh(
+            np.ascontiguousarray(vertices, dtype=np.float64),
+            np.ascontiguousarray(triangles, dtype=np.uint32),
+            optimize,
+            not simplify,  # skip_simplify
+            edge_length_fac,
+            edge_length_abs,
+            epsilon,
+            10.0,  # stop_energy
+            coarsen,
+            num_threads,
+            80,  # num_opt_iter
+            3,  # loglevel (quiet overrides it)
+            True,  # quiet
+            False,  # vtk_ordering
+            False,  # disable_filtering
+            np.empty((0, 3), dtype=np.float64),  # no background sizing field
+            np.empty((0, 4), dtype=np.int32),
+            np.empty(0, dtype=np.float64),
+        )
 
 
 def tetrahedralize(
