@@ -83,9 +83,12 @@ def test_spot_matches_libigl():
     V, T, bi, bv = emb.prepare_embedding(spot_cage, edge_length_fac=0.035)
     H = np.asarray(harmonic_mesh_weights(V, T, bi, bv))
     ref = igl.harmonic(V, T, bi, bv, 1)
-    # two direct solvers of the same system agree to about cond(L_FF) * eps, and fTetWild's meshes vary
-    # from run to run (it is not reproducible): up to 6.1e-8 seen, hence 1e-6 (weights are in [0, 1])
-    assert np.abs(H - ref).max() <= 1e-6
+    # fTetWild's meshes vary from run to run (it is not reproducible); on some the free block is so
+    # ill-conditioned that two direct solvers differ by up to 7e-7 (1e-14 on most) while both reproduce
+    # linear functions to 1e-11: the difference lies along a near-null direction. So the weights are
+    # compared within 1e-5 (they lie in [0, 1]) and the accuracy is checked by linear reproduction
+    assert np.abs(H - ref).max() <= 1e-5
+    np.testing.assert_allclose(H @ np.asarray(spot_cage.vertices), V, atol=1e-9)
     binding = cj.bind(np.asarray(mesh.vertices), spot_cage, method="harmonic", embedding=(V, T), outside="clamp")
     np.testing.assert_allclose(binding.deform(spot_cage.vertices), mesh.vertices, atol=1e-9)
 
