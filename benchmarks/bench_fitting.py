@@ -160,6 +160,9 @@ def clouds(posed: np.ndarray, diag: float, n: int, rng):
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--models", default="spot,blob", help="comma-separated cases to run (spot, blob)")
+    p.add_argument("--deformations", type=int, default=5,
+                   help="known deformations (seeds 0, 1, ...) of each model for the table of the defaults over "
+                        "deformations (0: skip; the smoke run uses 1)")
     args = p.parse_args()
     setup(args)
     import cagejax as cj
@@ -171,7 +174,7 @@ def main() -> None:
     n_cloud = 500 if args.smoke else 5000
     smoke_schedule = fit.ScanSchedule(rigidity=(1.0, 0.0), samples=(None, None), plane=(1000.0, 0.0), iterations=2,
                                       inner_steps=3)
-    rows, nn_rows = [], []
+    rows, nn_rows, deformation_rows = [], [], []
     for name, v, _faces, cage, seed in models(args.smoke):
         if name not in args.models.split(","):
             continue
@@ -241,10 +244,43 @@ def main() -> None:
                 row["goal"] = "no (projected time)"
             rows.append(row)
             print_table(rows[-1:])
+
+        # the defaults (and robust=True) over several known deformations of the same model, clean clouds
+        n_deform = 1 if args.smoke else args.deformations
+        for deform_seed in range(n_deform):
+            truth_k = deformed_cage(np.asarray(cage.vertices), deform_seed)
+            posed_k = np.asarray(binding.deform(truth_k.astype(dtype)), dtype=np.float64)
+            disp_k = np.linalg.norm(truth_k - np.asarray(cage.vertices), axis=1) / diag
+            cloud_k = clouds(posed_k, diag, n_cloud, np.random.default_rng(0))["clean"].astype(dtype)
+            for label, kw in (("scan (defaults)", {}), ("scan robust=True", dict(robust=True))):
+                kw = dict(loss="chamfer") | kw
+                if args.smoke:
+                    kw["solver"] = smoke_schedule
+                start = time.perf_counter()
+                res = fit.fit_cage(binding, cloud_k, **kw)
+                warm = time.perf_counter() - start
+                cage_err = float(np.linalg.norm(res.cage_vertices - truth_k, axis=1).max() / diag)
+                model_err = hausdorff(res.points, posed_k) / diag
+                ok = model_err <= 5e-3 and cage_err <= 2e-2 and warm <= 100 * bind_s
+                deformation_rows.append({"model": name, "deformation": deform_seed,
+                                         "mean, max disp": f"{disp_k.mean():.3f}, {disp_k.max():.3f}",
+                                         "method": label, "s": warm, "x bind": warm / bind_s, "cage": cage_err,
+                                         "model err": model_err, "goal": "yes" if ok else "no"})
+                print_table(deformation_rows[-1:])
     print()
     print_table(nn_rows)
     print()
     print_table(rows)
+    if deformation_rows:
+        print()
+        print_table(deformation_rows)
+        for name in dict.fromkeys(r["model"] for r in deformation_rows):
+            for label in dict.fromkeys(r["method"] for r in deformation_rows):
+                sel = [r for r in deformation_rows if r["model"] == name and r["method"] == label]
+                print(f"{name} {label}: goal met on {sum(r['goal'] == 'yes' for r in sel)} of {len(sel)} deformations;"
+                      f" cage median {np.median([r['cage'] for r in sel]):.4g}, worst {max(r['cage'] for r in sel):.4g};"
+                      f" model median {np.median([r['model err'] for r in sel]):.4g},"
+                      f" worst {max(r['model err'] for r in sel):.4g}")
 
 
 if __name__ == "__main__":
