@@ -161,8 +161,8 @@ def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--models", default="spot,blob", help="comma-separated cases to run (spot, blob)")
     p.add_argument("--deformations", type=int, default=5,
-                   help="known deformations (seeds 0, 1, ...) of each model for the table of the defaults over "
-                        "deformations (0: skip; the smoke run uses 1)")
+                   help="known deformations (seeds 0, 1, ...) of each model for the table of the "
+                        "defaults over deformations (0: skip; the smoke run uses 1)")
     args = p.parse_args()
     setup(args)
     import cagejax as cj
@@ -262,10 +262,11 @@ def main() -> None:
                 cage_err = float(np.linalg.norm(res.cage_vertices - truth_k, axis=1).max() / diag)
                 model_err = hausdorff(res.points, posed_k) / diag
                 ok = model_err <= 5e-3 and cage_err <= 2e-2 and warm <= 100 * bind_s
-                deformation_rows.append({"model": name, "deformation": deform_seed,
-                                         "mean, max disp": f"{disp_k.mean():.3f}, {disp_k.max():.3f}",
-                                         "method": label, "s": warm, "x bind": warm / bind_s, "cage": cage_err,
-                                         "model err": model_err, "goal": "yes" if ok else "no"})
+                deformation_rows.append({
+                    "model": name, "deformation": deform_seed,
+                    "mean, max disp": f"{disp_k.mean():.3f}, {disp_k.max():.3f}", "method": label, "s": warm,
+                    "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
+                    "goal": "yes" if ok else "no"})
                 print_table(deformation_rows[-1:])
     print()
     print_table(nn_rows)
@@ -277,10 +278,11 @@ def main() -> None:
         for name in dict.fromkeys(r["model"] for r in deformation_rows):
             for label in dict.fromkeys(r["method"] for r in deformation_rows):
                 sel = [r for r in deformation_rows if r["model"] == name and r["method"] == label]
-                print(f"{name} {label}: goal met on {sum(r['goal'] == 'yes' for r in sel)} of {len(sel)} deformations;"
-                      f" cage median {np.median([r['cage'] for r in sel]):.4g}, worst {max(r['cage'] for r in sel):.4g};"
-                      f" model median {np.median([r['model err'] for r in sel]):.4g},"
-                      f" worst {max(r['model err'] for r in sel):.4g}")
+                cage_errs, model_errs = [r["cage"] for r in sel], [r["model err"] for r in sel]
+                met = sum(r["goal"] == "yes" for r in sel)
+                print(f"{name} {label}: goal met on {met} of {len(sel)} deformations; cage median "
+                      f"{np.median(cage_errs):.4g}, worst {max(cage_errs):.4g}; model median "
+                      f"{np.median(model_errs):.4g}, worst {max(model_errs):.4g}")
 
 
 if __name__ == "__main__":
