@@ -20,38 +20,72 @@ steps=500, smoothness=1e-3)`) runs a few of its 500 steps; its `s` is projected 
 its errors are those after the steps run. The goal:
 model 5e-3, cage 2e-2 within 100x the bind time, twice that with noise or outliers.
 
+A second table fits the clean clouds of several known deformations of each model (`--deformations`,
+seeds 0, 1, ...) with the defaults and with `robust=True`: one deformation says little, because
+whether a limb ends in the right place depends on the deformation.
+
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
-Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.52 s, blob 0.33 s):
+Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.65 s, blob 0.29 s):
 
-    model  target    method                         cold s  s      x bind  cage     model err  seen err  goal
-    -----  --------  -----------------------------  ------  -----  ------  -------  ---------  --------  -------------------
-    spot   clean     descent adam, 10 of 500 steps  12.41   620.7  1196    0.1813   0.07514              no (projected time)
-    spot   clean     scan (defaults)                29.64   7.311  14.09   0.00687  0.002287             yes
-    spot   noise     scan (defaults)                8.569   8.513  16.4    0.0224   0.007716             yes
-    spot   outliers  scan (defaults)                8.235   8.166  15.74   0.5267   0.1837               no
-    spot   outliers  scan robust=True               25.71   7.323  14.11   0.02666  0.007458             yes
-    spot   outliers  scan robust='trimmed'          35.59   12.46  24      0.05377  0.01329              no
-    spot   noise     scan robust=True               7.653   6.732  12.97   0.02213  0.007483             yes
-    spot   partial   scan one_sided=True            16.43   3.047  5.873   0.2667   0.1533     0.01209   no
-    spot   partial   scan one_sided, trimmed        24.32   5.285  10.19   0.2659   0.1534     0.01172   no
-    spot   surface   point_to_surface (defaults)    42.03   9.365  18.05   0.09477  0.01102              no
-    blob   clean     descent adam, 10 of 500 steps  13.99   699.7  2150    0.2579   0.02338              no (projected time)
-    blob   clean     scan (defaults)                30.24   5.359  16.47   0.08507  0.007587             no
-    blob   noise     scan (defaults)                6.163   5.957  18.3    0.07558  0.009727             no
-    blob   outliers  scan (defaults)                5.156   5.145  15.81   0.0885   0.008821             no
-    blob   outliers  scan robust=True               24.13   6.304  19.37   0.08806  0.007728             no
-    blob   outliers  scan robust='trimmed'          30.39   9.803  30.12   0.07788  0.007728             no
-    blob   noise     scan robust=True               5.974   5.519  16.96   0.07293  0.009664             no
-    blob   partial   scan one_sided=True            20.47   1.641  5.042   0.1514   0.04859    0.03664   no
-    blob   partial   scan one_sided, trimmed        21.57   2.879  8.847   0.2031   0.04522    0.03729   no
-    blob   surface   point_to_surface (defaults)    41.87   7.811  24      0.2022   0.009048             no
+    model  target    method                         cold s  s      x bind  cage      model err  seen err  goal
+    -----  --------  -----------------------------  ------  -----  ------  --------  ---------  --------  -------------------
+    spot   clean     descent adam, 10 of 500 steps  22.32   1116   1722    0.1813    0.07514              no (projected time)
+    spot   clean     scan (defaults)                37.03   9.588  14.8    0.006906  0.002299             yes
+    spot   noise     scan (defaults)                10.22   10.93  16.87   0.02098   0.007696             yes
+    spot   outliers  scan (defaults)                10.21   10.42  16.08   0.5407    0.2031               no
+    spot   outliers  scan robust=True               29.87   9.411  14.52   0.02669   0.007496             yes
+    spot   outliers  scan robust='trimmed'          38.25   16.19  24.98   0.05258   0.01276              no
+    spot   noise     scan robust=True               10.48   9.686  14.95   0.02284   0.00737              yes
+    spot   partial   scan one_sided=True            25.3    4.201  6.483   0.2667    0.1533     0.01209   no
+    spot   partial   scan one_sided, trimmed        27.42   6.145  9.484   0.2659    0.1534     0.01172   no
+    spot   surface   point_to_surface (defaults)    48.12   11.77  18.16   0.09543   0.01103              no
+    blob   clean     descent adam, 10 of 500 steps  19.99   999.3  3492    0.2579    0.02338              no (projected time)
+    blob   clean     scan (defaults)                31.64   6.468  22.6    0.08815   0.007537             no
+    blob   noise     scan (defaults)                6.275   6.394  22.34   0.07628   0.009784             no
+    blob   outliers  scan (defaults)                6.777   6.654  23.25   0.08709   0.008771             no
+    blob   outliers  scan robust=True               25.08   6.212  21.71   0.08707   0.007669             no
+    blob   outliers  scan robust='trimmed'          32.5    10.83  37.84   0.07513   0.007541             no
+    blob   noise     scan robust=True               6.826   7.152  24.99   0.07509   0.009609             no
+    blob   partial   scan one_sided=True            22.27   2.662  9.303   0.1512    0.04856    0.0366    no
+    blob   partial   scan one_sided, trimmed        25.36   4.353  15.21   0.2031    0.04522    0.03729   no
+    blob   surface   point_to_surface (defaults)    39.61   7.296  25.49   0.2041    0.008984             no
 
     model  pairs         kd-tree s  dense jax s  dense / tree
     -----  ------------  ---------  -----------  ------------
-    spot   11714 x 5000  0.01461    1.002        68.6
-    blob   10242 x 5000  0.01312    0.9558       72.88
+    spot   11714 x 5000  0.01938    1.714        88.46
+    blob   10242 x 5000  0.01804    1.548        85.8
+
+The defaults and `robust=True` over five known deformations (seeds 0-4; the table above is
+deformation 2 of Spot and 0 of the blob), clean clouds, bounds of the clean case:
+
+    model  deformation  mean, max disp  method            s      x bind  cage      model err  goal
+    -----  -----------  --------------  ----------------  -----  ------  --------  ---------  ----
+    spot   0            0.080, 0.220    scan (defaults)   10.44  16.11   0.2913    0.02933    no
+    spot   0            0.080, 0.220    scan robust=True  9.379  14.47   0.01776   0.005116   no
+    spot   1            0.080, 0.233    scan (defaults)   8.733  13.48   0.04998   0.007707   no
+    spot   1            0.080, 0.233    scan robust=True  8.736  13.48   0.03499   0.007848   no
+    spot   2            0.080, 0.277    scan (defaults)   8.732  13.48   0.006906  0.002299   yes
+    spot   2            0.080, 0.277    scan robust=True  8.437  13.02   0.02565   0.007696   no
+    spot   3            0.080, 0.233    scan (defaults)   8.795  13.57   0.007007  0.002342   yes
+    spot   3            0.080, 0.233    scan robust=True  8.325  12.85   0.0219    0.00705    no
+    spot   4            0.080, 0.212    scan (defaults)   8.456  13.05   0.1979    0.01226    no
+    spot   4            0.080, 0.212    scan robust=True  8.372  12.92   0.01853   0.005343   no
+    blob   0            0.080, 0.303    scan (defaults)   6.95   24.29   0.08815   0.007537   no
+    blob   0            0.080, 0.303    scan robust=True  7.002  24.47   0.08599   0.007733   no
+    blob   1            0.080, 0.279    scan (defaults)   6.668  23.3    0.07095   0.01179    no
+    blob   1            0.080, 0.279    scan robust=True  6.81   23.79   0.0717    0.01148    no
+    blob   2            0.080, 0.328    scan (defaults)   6.364  22.24   0.076     0.009413   no
+    blob   2            0.080, 0.328    scan robust=True  6.433  22.48   0.07741   0.009554   no
+    blob   3            0.080, 0.292    scan (defaults)   6.852  23.94   0.07529   0.008968   no
+    blob   3            0.080, 0.292    scan robust=True  7.905  27.62   0.07455   0.009084   no
+    blob   4            0.080, 0.291    scan (defaults)   7.255  25.35   0.08546   0.009275   no
+    blob   4            0.080, 0.291    scan robust=True  6.901  24.11   0.08569   0.009383   no
+    spot scan (defaults): goal met on 2 of 5 deformations; cage median 0.04998, worst 0.2913; model median 0.007707, worst 0.02933
+    spot scan robust=True: goal met on 0 of 5 deformations; cage median 0.0219, worst 0.03499; model median 0.00705, worst 0.007848
+    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.076, worst 0.08815; model median 0.009275, worst 0.01179
+    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07741, worst 0.08599; model median 0.009383, worst 0.01148
 """
 
 from __future__ import annotations
