@@ -240,9 +240,22 @@ def test_scan_outliers_need_robust(scan_case):
     target[rng.choice(len(cloud), k, replace=False)] = rng.uniform(posed.min(0), posed.max(0), (k, 3))
     cage_err, model_err = _errors(fit.fit_cage(binding, target, loss="chamfer", robust=True), truth, posed, cage)
     assert model_err < 2e-2, (cage_err, model_err)
-    plain = _errors(fit.fit_cage(binding, target, loss="chamfer", solver=fit.ScanSchedule(
-        rigidity=(1.0, 0.0), samples=(None, None), plane=(1000.0, 0.0), iterations=5)), truth, posed, cage)
-    assert plain[1] > 2 * model_err  # without a robust penalty the outliers pull the model
+    schedule = fit.ScanSchedule(rigidity=(1.0, 0.0), samples=(None, None), plane=(1000.0, 0.0), iterations=5,
+                                robust_restart=False)
+    plain = fit.fit_cage(binding, target, loss="chamfer", solver=schedule)
+    plain_err = _errors(plain, truth, posed, cage)
+    assert plain_err[1] > 2 * model_err  # without a robust penalty the outliers pull the model
+    # the robust restart runs the same stages with Geman-McClure residuals and keeps the cage with the lower
+    # plain loss. Outliers count in the plain loss, so here it keeps the plain cage: robust=True is the cure
+    restart = fit.ScanSchedule(rigidity=(1.0, 0.0), samples=(None, None), plane=(1000.0, 0.0), iterations=5)
+    for tgt in (target, cloud):
+        runs = [fit.fit_cage(binding, tgt, loss="chamfer", solver=schedule),
+                fit.fit_cage(binding, tgt, loss="chamfer", solver=schedule, robust=True)]
+        plain_losses = [float(fit.fitting_loss(binding, r.cage_vertices, tgt, loss="chamfer")[0]) for r in runs]
+        kept = runs[int(np.argmin(plain_losses))]
+        restarted = fit.fit_cage(binding, tgt, loss="chamfer", solver=restart)
+        np.testing.assert_allclose(restarted.cage_vertices, kept.cage_vertices, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(restarted.loss, min(plain_losses), rtol=1e-9)
 
 
 @pytest.mark.slow

@@ -56,8 +56,8 @@ class ScanSchedule(eqx.Module):
       posed model (both by local PCA, Hoppe et al. 1992). A large weight lets ICP converge along
       the surface but leaves the model free to slide within it; the last stage lowers it so that
       the plain distances pin that sliding down. Default `(1000, 1000, 1000, 100, 1000, 10)`:
-      on Spot with a 5,000-point cloud (`bench_fitting.py`) the posed model ends 0.0023 of the
-      diagonal from the true one (largest cage-vertex error 0.0069); a last stage at 1000 left
+      on Spot with a 5,000-point cloud (`bench_fitting.py`, deformation 2) the posed model ends
+      0.0023 of the diagonal from the true one (largest cage-vertex error 0.0069); a last stage at 1000 left
       0.0074 (0.016), almost all of it sliding along the surface; at 0 (the Chamfer distance
       itself) 0.0068 (0.017).
     - `iterations`: nearest-neighbour matchings per stage; `inner_steps`: L-BFGS steps between
@@ -67,6 +67,15 @@ class ScanSchedule(eqx.Module):
       discounts the parts of the model that are still far from their targets early on, and the
       fit stalls; measured on Spot with 5% outliers, 3 gave a model error 4x larger);
       `seed`: of the subsets.
+    - `robust_restart` (default `True`): when `fit_cage`'s `robust` is off, run the stages a
+      second time with Geman-McClure residuals (scale as above) and keep whichever cage has
+      the lower final value of the loss asked for (evaluated the same way for both, at fresh
+      matches). Early on, the nearest neighbours of a limb that is still far from its place are
+      wrong, and in plain least squares they can drag it into a wrong local minimum; the robust
+      run discounts them. Measured on Spot over five deformations (`bench_fitting.py`): plain
+      alone ended with a cage error of 0.20 and 0.29 on two of them, the restart at most 0.035;
+      on the other deformations the plain run has the lower loss and is kept. It doubles the
+      time.
     """
 
     align: str = eqx.field(static=True, default="similarity")
@@ -78,6 +87,7 @@ class ScanSchedule(eqx.Module):
     iterations: int = eqx.field(static=True, default=10)
     inner_steps: int = eqx.field(static=True, default=10)
     robust_factor: float = eqx.field(static=True, default=10.0)
+    robust_restart: bool = eqx.field(static=True, default=True)
     seed: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
@@ -176,29 +186,44 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
     to_target = SurfaceIndex(target, target_faces) if kind == "point_to_surface" else PointIndex(target)
     normals = cloud_normals(target) if kind == "chamfer" and not one_sided else None
     linear = get_method(binding.method).pose is None and data.constraint_index is None
-    rng = np.random.default_rng(schedule.seed + 1)
     floor = float(data.robust_scale)
-    histories, term_histories = [], []
+    u0 = u
+
+    def run_stages(stage_loss_fn):
+        rng = np.random.default_rng(schedule.seed + 1)
+        u = u0
+        histories, term_histories = [], []
+        for stage_rigidity, n_samples, plane in zip(schedule.rigidity, schedule.samples, schedule.plane,
+                                                    strict=True):
+            n = binding.n_points
+            if linear and n_samples is not None and n_samples < n:
+                stage_binding = _subset(binding, jnp.asarray(np.sort(rng.choice(n, n_samples, replace=False))))
+            else:
+                stage_binding = binding
+            weights = dict(data.weights, rigidity=base_rigidity + jnp.asarray(stage_rigidity, dtype=dtype))
+            stage = eqx.tree_at(lambda d: (d.binding, d.weights), data, (stage_binding, weights))
+            for _ in range(schedule.iterations):
+                stage = _match(stage, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params,
+                               normals, plane)
+                u, history, terms, _, _ = optimize(stage_loss_fn, u, stage, lbfgs, schedule.inner_steps)
+                histories.append(history)
+                term_histories.append(terms)
+        # the loss asked for, at fresh matches without the stages' point-to-plane terms
+        final_data = _match(final_base, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params,
+                            normals, 0.0)
+        final, final_terms = loss_fn(u, final_data)
+        history = jnp.concatenate(histories)
+        terms = {k: jnp.concatenate([t[k] for t in term_histories]) for k in term_histories[0]}
+        return u, final_data, history, terms, final, final_terms
+
     base_rigidity = data.weights["rigidity"]
-    for stage_rigidity, n_samples, plane in zip(schedule.rigidity, schedule.samples, schedule.plane, strict=True):
-        n = binding.n_points
-        if linear and n_samples is not None and n_samples < n:
-            stage_binding = _subset(binding, jnp.asarray(np.sort(rng.choice(n, n_samples, replace=False))))
-        else:
-            stage_binding = binding
-        weights = dict(data.weights, rigidity=base_rigidity + jnp.asarray(stage_rigidity, dtype=dtype))
-        stage = eqx.tree_at(lambda d: (d.binding, d.weights), data, (stage_binding, weights))
-        for _ in range(schedule.iterations):
-            stage = _match(stage, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params,
-                           normals, plane)
-            u, history, terms, _, _ = optimize(loss_fn, u, stage, lbfgs, schedule.inner_steps)
-            histories.append(history)
-            term_histories.append(terms)
-    data = eqx.tree_at(lambda d: d.weights, data, dict(data.weights, rigidity=base_rigidity))
-    data = _match(data, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, normals, 0.0)
-    final, final_terms = loss_fn(u, data)
-    history = jnp.concatenate(histories)
-    terms = {k: jnp.concatenate([t[k] for t in term_histories]) for k in term_histories[0]}
+    final_base = eqx.tree_at(lambda d: d.weights, data, dict(data.weights, rigidity=base_rigidity))
+    best = run_stages(loss_fn)
+    if schedule.robust_restart and robust == "none":
+        other = run_stages(_fit_loss_fn(kind, "geman_mcclure", one_sided))
+        if float(other[4]) < float(best[4]):
+            best = other
+    u, data, history, terms, final, final_terms = best
     return _cage_from_params(u, data), history, terms, final, final_terms
 
 
