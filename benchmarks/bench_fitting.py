@@ -22,7 +22,10 @@ model 5e-3, cage 2e-2 within 100x the bind time, twice that with noise or outlie
 
 A second table fits the clean clouds of several known deformations of each model (`--deformations`,
 seeds 0, 1, ...) with the defaults and with `robust=True`: one deformation says little, because
-whether a limb ends in the right place depends on the deformation.
+whether a limb ends in the right place depends on the deformation. Its `chamfer / truth's` is
+the Chamfer distance of the fitted model to the cloud over that of the true deformed model:
+below 1, the fit is a better minimizer of the objective than the truth, and what error remains
+is the objective's (a cloud of 5,000 of the model's vertices), not the solver's.
 
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
@@ -146,6 +149,14 @@ def hausdorff(a: np.ndarray, b: np.ndarray) -> float:
     from scipy.spatial import cKDTree
 
     return float(max(cKDTree(b).query(a)[0].max(), cKDTree(a).query(b)[0].max()))
+
+
+def chamfer(points: np.ndarray, cloud: np.ndarray) -> float:
+    """The symmetric Chamfer distance of `fit_cage` (mean squared nearest distances both ways)."""
+    from scipy.spatial import cKDTree
+
+    points, cloud = np.asarray(points, dtype=np.float64), np.asarray(cloud, dtype=np.float64)
+    return float(np.mean(cKDTree(cloud).query(points)[0] ** 2) + np.mean(cKDTree(points).query(cloud)[0] ** 2))
 
 
 def models(smoke: bool):
@@ -295,12 +306,13 @@ def main() -> None:
                 warm = time.perf_counter() - start
                 cage_err = float(np.linalg.norm(res.cage_vertices - truth_k, axis=1).max() / diag)
                 model_err = hausdorff(res.points, posed_k) / diag
+                loss_ratio = chamfer(res.points, cloud_k) / chamfer(posed_k, cloud_k)
                 ok = model_err <= 5e-3 and cage_err <= 2e-2 and warm <= 100 * bind_s
                 deformation_rows.append({
                     "model": name, "deformation": deform_seed,
                     "mean, max disp": f"{disp_k.mean():.3f}, {disp_k.max():.3f}", "method": label, "s": warm,
                     "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
-                    "goal": "yes" if ok else "no"})
+                    "chamfer / truth's": loss_ratio, "goal": "yes" if ok else "no"})
                 print_table(deformation_rows[-1:])
     print()
     print_table(nn_rows)
