@@ -30,64 +30,65 @@ is the objective's (a cloud of 5,000 of the model's vertices), not the solver's.
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
-Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.65 s, blob 0.29 s):
+Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.87 s, blob 0.39 s; this VM's
+speed varies from run to run: 0.52-0.65 s for the same Spot bind in other runs):
 
     model  target    method                         cold s  s      x bind  cage      model err  seen err  goal
     -----  --------  -----------------------------  ------  -----  ------  --------  ---------  --------  -------------------
-    spot   clean     descent adam, 10 of 500 steps  22.32   1116   1722    0.1813    0.07514              no (projected time)
-    spot   clean     scan (defaults)                37.03   9.588  14.8    0.006906  0.002299             yes
-    spot   noise     scan (defaults)                10.22   10.93  16.87   0.02098   0.007696             yes
-    spot   outliers  scan (defaults)                10.21   10.42  16.08   0.5407    0.2031               no
-    spot   outliers  scan robust=True               29.87   9.411  14.52   0.02669   0.007496             yes
-    spot   outliers  scan robust='trimmed'          38.25   16.19  24.98   0.05258   0.01276              no
-    spot   noise     scan robust=True               10.48   9.686  14.95   0.02284   0.00737              yes
-    spot   partial   scan one_sided=True            25.3    4.201  6.483   0.2667    0.1533     0.01209   no
-    spot   partial   scan one_sided, trimmed        27.42   6.145  9.484   0.2659    0.1534     0.01172   no
-    spot   surface   point_to_surface (defaults)    48.12   11.77  18.16   0.09543   0.01103              no
-    blob   clean     descent adam, 10 of 500 steps  19.99   999.3  3492    0.2579    0.02338              no (projected time)
-    blob   clean     scan (defaults)                31.64   6.468  22.6    0.08815   0.007537             no
-    blob   noise     scan (defaults)                6.275   6.394  22.34   0.07628   0.009784             no
-    blob   outliers  scan (defaults)                6.777   6.654  23.25   0.08709   0.008771             no
-    blob   outliers  scan robust=True               25.08   6.212  21.71   0.08707   0.007669             no
-    blob   outliers  scan robust='trimmed'          32.5    10.83  37.84   0.07513   0.007541             no
-    blob   noise     scan robust=True               6.826   7.152  24.99   0.07509   0.009609             no
-    blob   partial   scan one_sided=True            22.27   2.662  9.303   0.1512    0.04856    0.0366    no
-    blob   partial   scan one_sided, trimmed        25.36   4.353  15.21   0.2031    0.04522    0.03729   no
-    blob   surface   point_to_surface (defaults)    39.61   7.296  25.49   0.2041    0.008984             no
+    spot   clean     descent adam, 10 of 500 steps  25.26   1263   1444    0.1813    0.07514              no (projected time)
+    spot   clean     scan (defaults)                86.48   25.2   28.82   0.006906  0.002299             yes
+    spot   noise     scan (defaults)                26.79   22.72  25.99   0.02098   0.007696             yes
+    spot   outliers  scan (defaults)                26.51   27.05  30.93   0.5407    0.2031               no
+    spot   outliers  scan robust=True               14.09   11.73  13.42   0.02669   0.007496             yes
+    spot   outliers  scan robust='trimmed'          54.11   20.14  23.03   0.05258   0.01276              no
+    spot   noise     scan robust=True               13.52   13.49  15.42   0.02284   0.00737              yes
+    spot   partial   scan one_sided=True            71.03   13.88  15.87   0.2666    0.1529     0.01126   no
+    spot   partial   scan one_sided, trimmed        33.65   8.202  9.379   0.2659    0.1534     0.01172   no
+    spot   surface   point_to_surface (defaults)    120.7   32.07  36.68   0.09543   0.01103              no
+    blob   clean     descent adam, 10 of 500 steps  26.75   1337   3456    0.2579    0.02338              no (projected time)
+    blob   clean     scan (defaults)                65.5    13.43  34.71   0.08599   0.007733             no
+    blob   noise     scan (defaults)                16.06   14.38  37.16   0.07628   0.009784             no
+    blob   outliers  scan (defaults)                13.38   14.99  38.74   0.08709   0.008771             no
+    blob   outliers  scan robust=True               8.052   7.326  18.93   0.08707   0.007669             no
+    blob   outliers  scan robust='trimmed'          39.77   11.49  29.69   0.07513   0.007541             no
+    blob   noise     scan robust=True               6.863   6.936  17.93   0.07509   0.009609             no
+    blob   partial   scan one_sided=True            56.01   7.948  20.54   0.1512    0.04856    0.0366    no
+    blob   partial   scan one_sided, trimmed        34.55   5.18   13.39   0.2031    0.04522    0.03729   no
+    blob   surface   point_to_surface (defaults)    98.01   16.82  43.48   0.2165    0.008992             no
 
     model  pairs         kd-tree s  dense jax s  dense / tree
     -----  ------------  ---------  -----------  ------------
-    spot   11714 x 5000  0.01938    1.714        88.46
-    blob   10242 x 5000  0.01804    1.548        85.8
+    spot   11714 x 5000  0.02012    2.979        148.1
+    blob   10242 x 5000  0.01863    1.9          102
 
 The defaults and `robust=True` over five known deformations (seeds 0-4; the table above is
 deformation 2 of Spot and 0 of the blob), clean clouds, bounds of the clean case:
 
-    model  deformation  mean, max disp  method            s      x bind  cage      model err  goal
-    -----  -----------  --------------  ----------------  -----  ------  --------  ---------  ----
-    spot   0            0.080, 0.220    scan (defaults)   10.44  16.11   0.2913    0.02933    no
-    spot   0            0.080, 0.220    scan robust=True  9.379  14.47   0.01776   0.005116   no
-    spot   1            0.080, 0.233    scan (defaults)   8.733  13.48   0.04998   0.007707   no
-    spot   1            0.080, 0.233    scan robust=True  8.736  13.48   0.03499   0.007848   no
-    spot   2            0.080, 0.277    scan (defaults)   8.732  13.48   0.006906  0.002299   yes
-    spot   2            0.080, 0.277    scan robust=True  8.437  13.02   0.02565   0.007696   no
-    spot   3            0.080, 0.233    scan (defaults)   8.795  13.57   0.007007  0.002342   yes
-    spot   3            0.080, 0.233    scan robust=True  8.325  12.85   0.0219    0.00705    no
-    spot   4            0.080, 0.212    scan (defaults)   8.456  13.05   0.1979    0.01226    no
-    spot   4            0.080, 0.212    scan robust=True  8.372  12.92   0.01853   0.005343   no
-    blob   0            0.080, 0.303    scan (defaults)   6.95   24.29   0.08815   0.007537   no
-    blob   0            0.080, 0.303    scan robust=True  7.002  24.47   0.08599   0.007733   no
-    blob   1            0.080, 0.279    scan (defaults)   6.668  23.3    0.07095   0.01179    no
-    blob   1            0.080, 0.279    scan robust=True  6.81   23.79   0.0717    0.01148    no
-    blob   2            0.080, 0.328    scan (defaults)   6.364  22.24   0.076     0.009413   no
-    blob   2            0.080, 0.328    scan robust=True  6.433  22.48   0.07741   0.009554   no
-    blob   3            0.080, 0.292    scan (defaults)   6.852  23.94   0.07529   0.008968   no
-    blob   3            0.080, 0.292    scan robust=True  7.905  27.62   0.07455   0.009084   no
-    blob   4            0.080, 0.291    scan (defaults)   7.255  25.35   0.08546   0.009275   no
-    blob   4            0.080, 0.291    scan robust=True  6.901  24.11   0.08569   0.009383   no
-    spot scan (defaults): goal met on 2 of 5 deformations; cage median 0.04998, worst 0.2913; model median 0.007707, worst 0.02933
+    model  deformation  mean, max disp  method            s      x bind  cage      model err  chamfer / truth's  goal
+    -----  -----------  --------------  ----------------  -----  ------  --------  ---------  -----------------  ----
+    spot   0            0.080, 0.220    scan (defaults)   25.65  29.33   0.01776   0.005116   0.9938             no
+    spot   0            0.080, 0.220    scan robust=True  14.61  16.7    0.01776   0.005116   0.9938             no
+    spot   1            0.080, 0.233    scan (defaults)   28.41  32.49   0.03499   0.007848   0.9994             no
+    spot   1            0.080, 0.233    scan robust=True  12.65  14.47   0.03499   0.007848   0.9994             no
+    spot   2            0.080, 0.277    scan (defaults)   26.2   29.96   0.006906  0.002299   0.9944             yes
+    spot   2            0.080, 0.277    scan robust=True  14.1   16.13   0.02565   0.007696   1.008              no
+    spot   3            0.080, 0.233    scan (defaults)   23.2   26.53   0.007007  0.002342   0.9945             yes
+    spot   3            0.080, 0.233    scan robust=True  11.51  13.16   0.0219    0.00705    1.004              no
+    spot   4            0.080, 0.212    scan (defaults)   24.76  28.31   0.01853   0.005343   0.9937             no
+    spot   4            0.080, 0.212    scan robust=True  9.687  11.08   0.01853   0.005343   0.9937             no
+    blob   0            0.080, 0.303    scan (defaults)   14.33  37.03   0.08599   0.007733   1.123              no
+    blob   0            0.080, 0.303    scan robust=True  7.174  18.54   0.08599   0.007733   1.123              no
+    blob   1            0.080, 0.279    scan (defaults)   13.29  34.35   0.0717    0.01148    1.216              no
+    blob   1            0.080, 0.279    scan robust=True  6.955  17.97   0.0717    0.01148    1.216              no
+    blob   2            0.080, 0.328    scan (defaults)   13.67  35.34   0.076     0.009413   1.141              no
+    blob   2            0.080, 0.328    scan robust=True  6.838  17.67   0.07741   0.009554   1.154              no
+    blob   3            0.080, 0.292    scan (defaults)   13.75  35.54   0.07455   0.009084   1.161              no
+    blob   3            0.080, 0.292    scan robust=True  6.941  17.94   0.07455   0.009084   1.161              no
+    blob   4            0.080, 0.291    scan (defaults)   15.23  39.37   0.08569   0.009383   1.176              no
+    blob   4            0.080, 0.291    scan robust=True  7.329  18.94   0.08569   0.009383   1.176              no
+    spot scan (defaults): goal met on 2 of 5 deformations; cage median 0.01776, worst 0.03499; model median 0.005116, worst 0.007848
     spot scan robust=True: goal met on 0 of 5 deformations; cage median 0.0219, worst 0.03499; model median 0.00705, worst 0.007848
-    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.076, worst 0.08815; model median 0.009275, worst 0.01179
+    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.076, worst 0.08599; model median 0.009383, worst 0.01148
     blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07741, worst 0.08599; model median 0.009383, worst 0.01148
 """
 
