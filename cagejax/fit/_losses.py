@@ -140,8 +140,9 @@ def robust_mean(r2: Float[Array, " n"], kind: str, scale, trim) -> Float[Array, 
 
     `"none"`: `mean(r2)`. `"huber"` (Huber 1964): `r2` below `scale^2`, `2 scale r - scale^2`
     above. `"geman_mcclure"` (Geman & McClure 1987): `scale^2 r2 / (scale^2 + r2)`, which
-    saturates, so far outliers stop pulling. `"trimmed"` (least trimmed squares, Rousseeuw 1984):
-    the mean of the `1 - trim` smallest `r2` (the quantile is a constant of the gradient).
+    saturates, so far outliers stop pulling; an infinite scale gives `r2` exactly. `"trimmed"`
+    (least trimmed squares, Rousseeuw 1984): the mean of the `1 - trim` smallest `r2` (the
+    quantile is a constant of the gradient).
     All equal `r2` for small residuals."""
     if kind == "none":
         return jnp.mean(r2)
@@ -150,7 +151,7 @@ def robust_mean(r2: Float[Array, " n"], kind: str, scale, trim) -> Float[Array, 
         r = jnp.sqrt(jnp.maximum(r2, s2))  # the branch below s2 is not evaluated there: keep sqrt finite
         return jnp.mean(jnp.where(r2 <= s2, r2, 2.0 * scale * r - s2))
     if kind == "geman_mcclure":
-        return jnp.mean(s2 * r2 / (s2 + r2))
+        return jnp.mean(r2 / (1.0 + r2 / s2))
     cut = jax.lax.stop_gradient(jnp.quantile(r2, 1.0 - trim))
     keep = (r2 <= cut).astype(r2.dtype)
     return jnp.sum(keep * r2) / jnp.maximum(jnp.sum(keep), 1.0)

@@ -182,6 +182,9 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
                                       trim=schedule.align_trim, one_sided=one_sided)
             data = eqx.tree_at(lambda d: d.rest, data, jnp.asarray(s * rest @ rot.T + t, dtype=dtype))
     loss_fn = _fit_loss_fn(kind, robust, one_sided)
+    # plain least squares is Geman-McClure with infinite scales (`robust_mean`): the plain run and
+    # the robust restart share one compilation per stage, and so do fits with and without `robust=True`
+    stage_loss_fn = _fit_loss_fn(kind, "geman_mcclure" if robust == "none" else robust, one_sided)
     lbfgs = make_optimizer("lbfgs", 1.0)
     to_target = SurfaceIndex(target, target_faces) if kind == "point_to_surface" else PointIndex(target)
     normals = cloud_normals(target) if kind == "chamfer" and not one_sided else None
@@ -189,7 +192,7 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
     floor = float(data.robust_scale)
     u0 = u
 
-    def run_stages(stage_loss_fn):
+    def run_stages(robust_scales: bool):
         rng = np.random.default_rng(schedule.seed + 1)
         u = u0
         histories, term_histories = [], []
@@ -204,7 +207,7 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
             stage = eqx.tree_at(lambda d: (d.binding, d.weights), data, (stage_binding, weights))
             for _ in range(schedule.iterations):
                 stage = _match(stage, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params,
-                               normals, plane)
+                               normals, plane, robust_scales)
                 u, history, terms, _, _ = optimize(stage_loss_fn, u, stage, lbfgs, schedule.inner_steps)
                 histories.append(history)
                 term_histories.append(terms)
@@ -218,18 +221,20 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
 
     base_rigidity = data.weights["rigidity"]
     final_base = eqx.tree_at(lambda d: d.weights, data, dict(data.weights, rigidity=base_rigidity))
-    best = run_stages(loss_fn)
+    best = run_stages(robust != "none")
     if schedule.robust_restart and robust == "none":
-        other = run_stages(_fit_loss_fn(kind, "geman_mcclure", one_sided))
+        other = run_stages(True)
         if float(other[4]) < float(best[4]):
             best = other
     u, data, history, terms, final, final_terms = best
     return _cage_from_params(u, data), history, terms, final, final_terms
 
 
-def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_from_params, normals, plane):
+def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_from_params, normals, plane,
+           robust_scales=True):
     """Nearest neighbours both ways at the current cage, the normals of the point-to-plane terms,
-    and the robust scale of each direction from its own residuals."""
+    and the robust scale of each direction from its own residuals (infinite, for plain least
+    squares, unless `robust_scales`)."""
     dtype = data.rest.dtype
     x = cage_from_params(u, data)
     posed = np.asarray(_deform(data.binding, x), dtype=np.float64)
@@ -246,7 +251,8 @@ def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_f
         if use_plane:
             d_fwd = d_fwd + plane * np.sum((posed - target[mt]) * normals[mt], axis=1) ** 2
         sigmas[0] = max(floor, schedule.robust_factor * float(np.median(np.sqrt(d_fwd) / scale)))
-    matches = Matches(jnp.asarray(mt), jnp.asarray(tm), scales=jnp.asarray(sigmas, dtype=dtype))
+    match_scales = sigmas if robust_scales else [np.inf, np.inf]
+    matches = Matches(jnp.asarray(mt), jnp.asarray(tm), scales=jnp.asarray(match_scales, dtype=dtype))
     if use_plane:
         matches = eqx.tree_at(lambda m: (m.normals, m.plane, m.model_normals), matches,
                               (jnp.asarray(normals[mt], dtype=dtype), jnp.asarray(plane, dtype=dtype),
