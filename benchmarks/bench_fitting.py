@@ -8,7 +8,8 @@ one end turns about a side axis, a gentle twist and two broad bumps, no folds; s
 cage-vertex displacement is 8% of the cage diagonal), then 5,000 of the deformed model's vertices
 in random order: clean, with Gaussian noise (0.2% of the diagonal per coordinate), or with 5% of
 them replaced by outliers uniform in the bounding box, or a partial scan (the half of the
-points on one side of a plane). Models: Spot subdivided once (11,714 vertices, its 120-vertex
+points on one side of a plane); `sampled` is 5,000 points uniform on the deformed surface instead
+(a scan samples the surface, not the model's vertices). Models: Spot subdivided once (11,714 vertices, its 120-vertex
 cage) and a lumpy asymmetric blob (10,242 vertices, a 58-vertex box cage of 6 x 2 x 2 quads).
 
 Errors are relative to the cage diagonal: `cage` the largest vertex error against the true cage,
@@ -189,6 +190,17 @@ def lumpy_blob():
     return u * lumps[:, None] * np.array([1.45, 0.55, 0.45]), np.asarray(sphere.triangles)
 
 
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, rng) -> np.ndarray:
+    """`n` points uniform on the triangle mesh (area-weighted triangles, uniform barycentrics)."""
+    corners = vertices[faces]
+    area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    tri = corners[rng.choice(len(faces), n, p=area / area.sum())]
+    a, b = rng.random(n), rng.random(n)
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    return tri[:, 0] + a[:, None] * (tri[:, 1] - tri[:, 0]) + b[:, None] * (tri[:, 2] - tri[:, 0])
+
+
 def clouds(posed: np.ndarray, diag: float, n: int, rng):
     """Shuffled clouds of `n` deformed model vertices: clean, noisy, with outliers, partial."""
     clean = posed[rng.choice(len(posed), n, replace=False)]
@@ -254,10 +266,12 @@ def main() -> None:
                  ("noise", "scan robust=True", dict(robust=True)),
                  ("partial", "scan one_sided=True", dict(one_sided=True)),
                  ("partial", "scan one_sided, trimmed", dict(one_sided=True, robust="trimmed")),
+                 ("sampled", "scan (defaults)", {}),
                  ("surface", "point_to_surface (defaults)", dict(loss="point_to_surface", target_faces=_faces))]
         if args.smoke:
             runs = runs[:2]
         targets["surface"] = posed
+        targets["sampled"] = surface_samples(posed, _faces, n_cloud, np.random.default_rng(1))
         seen = (posed - posed.mean(axis=0)) @ np.array([0.3, 0.2, 1.0]) > 0  # the side the partial scan sees
         for cond, label, kw in runs:
             kw = dict(loss="chamfer") | kw
@@ -276,7 +290,7 @@ def main() -> None:
             cage_err = float(np.linalg.norm(res.cage_vertices - truth, axis=1).max() / diag)
             model_err = hausdorff(res.points, posed) / diag
             seen_err = hausdorff(res.points[seen], posed[seen]) / diag
-            bound = 1.0 if cond in ("clean", "partial", "surface") else 2.0
+            bound = 1.0 if cond in ("clean", "partial", "sampled", "surface") else 2.0
             if cond == "partial":  # the unseen half is only held by the prior: the goal is for the seen half
                 ok = seen_err <= 5e-3 and warm <= 100 * bind_s
             else:
