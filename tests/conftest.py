@@ -2,7 +2,10 @@ import os
 
 # Tests check results, not speed, and most of their time is XLA compiling small programs: LLVM's
 # lowest optimization level about halves that (the compiled code runs slower, which the small
-# test inputs hardly notice). CAGEJAX_TEST_OPTIMIZE=1 keeps XLA's default.
+# test inputs hardly notice). CAGEJAX_TEST_OPTIMIZE=1 keeps XLA's default, as the slow set runs in
+# CI: at the lowest level, jaxlib 0.10.2 on an AMD EPYC computes a reverse-mode gradient of the QMVC
+# kernel that is off by 2e-2 (the values agree to 1e-16; at the default level it matches finite
+# differences to 1e-10), so second-order and gradient checks run compiled as users' code is.
 if os.environ.get("CAGEJAX_TEST_OPTIMIZE", "0") != "1" and "xla_backend_optimization_level" not in os.environ.get(
     "XLA_FLAGS", ""
 ):
