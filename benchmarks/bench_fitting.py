@@ -9,8 +9,9 @@ cage-vertex displacement is 8% of the cage diagonal), then 5,000 of the deformed
 in random order: clean, with Gaussian noise (0.2% of the diagonal per coordinate), or with 5% of
 them replaced by outliers uniform in the bounding box, or a partial scan (the half of the
 points on one side of a plane); `sampled` is 5,000 points uniform on the deformed surface instead
-(a scan samples the surface, not the model's vertices). Models: Spot subdivided once (11,714 vertices, its 120-vertex
-cage) and a lumpy asymmetric blob (10,242 vertices, a 58-vertex box cage of 6 x 2 x 2 quads).
+(a scan samples the surface, not the model's vertices). Models: Spot subdivided once (11,714
+vertices, its 120-vertex cage) and a lumpy asymmetric blob (10,242 vertices, a 58-vertex box cage
+of 6 x 2 x 2 quads).
 
 Errors are relative to the cage diagonal: `cage` the largest vertex error against the true cage,
 `model` the symmetric Hausdorff distance between the posed and the true deformed vertex sets.
@@ -31,66 +32,69 @@ is the objective's (a cloud of 5,000 of the model's vertices), not the solver's.
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
-Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.87 s, blob 0.39 s; this VM's
-speed varies from run to run: 0.52-0.65 s for the same Spot bind in other runs):
+Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.31 s, blob 0.12 s; this VM's
+speed varies from run to run: 0.52-0.87 s for the same Spot bind in other runs, where the scan fits
+took 23-28 s instead of 10-12 s):
 
     model  target    method                         cold s  s      x bind  cage      model err  seen err  goal
     -----  --------  -----------------------------  ------  -----  ------  --------  ---------  --------  -------------------
-    spot   clean     descent adam, 10 of 500 steps  25.26   1263   1444    0.1813    0.07514              no (projected time)
-    spot   clean     scan (defaults)                86.48   25.2   28.82   0.006906  0.002299             yes
-    spot   noise     scan (defaults)                26.79   22.72  25.99   0.02098   0.007696             yes
-    spot   outliers  scan (defaults)                26.51   27.05  30.93   0.5407    0.2031               no
-    spot   outliers  scan robust=True               14.09   11.73  13.42   0.02669   0.007496             yes
-    spot   outliers  scan robust='trimmed'          54.11   20.14  23.03   0.05258   0.01276              no
-    spot   noise     scan robust=True               13.52   13.49  15.42   0.02284   0.00737              yes
-    spot   partial   scan one_sided=True            71.03   13.88  15.87   0.2666    0.1529     0.01126   no
-    spot   partial   scan one_sided, trimmed        33.65   8.202  9.379   0.2659    0.1534     0.01172   no
-    spot   surface   point_to_surface (defaults)    120.7   32.07  36.68   0.09543   0.01103              no
-    blob   clean     descent adam, 10 of 500 steps  26.75   1337   3456    0.2579    0.02338              no (projected time)
-    blob   clean     scan (defaults)                65.5    13.43  34.71   0.08599   0.007733             no
-    blob   noise     scan (defaults)                16.06   14.38  37.16   0.07628   0.009784             no
-    blob   outliers  scan (defaults)                13.38   14.99  38.74   0.08709   0.008771             no
-    blob   outliers  scan robust=True               8.052   7.326  18.93   0.08707   0.007669             no
-    blob   outliers  scan robust='trimmed'          39.77   11.49  29.69   0.07513   0.007541             no
-    blob   noise     scan robust=True               6.863   6.936  17.93   0.07509   0.009609             no
-    blob   partial   scan one_sided=True            56.01   7.948  20.54   0.1512    0.04856    0.0366    no
-    blob   partial   scan one_sided, trimmed        34.55   5.18   13.39   0.2031    0.04522    0.03729   no
-    blob   surface   point_to_surface (defaults)    98.01   16.82  43.48   0.2165    0.008992             no
+    spot   clean     descent adam, 10 of 500 steps  9.998   499.9  1615    0.1813    0.07514              no (projected time)
+    spot   clean     scan (defaults)                30.81   11.77  38.01   0.006906  0.002299             yes
+    spot   noise     scan (defaults)                12.9    11.64  37.6    0.02098   0.007696             yes
+    spot   outliers  scan (defaults)                11.19   10.59  34.21   0.5407    0.2031               no
+    spot   outliers  scan robust=True               5.925   5.497  17.76   0.02652   0.00748              yes
+    spot   outliers  scan robust='trimmed'          26.23   9.558  30.88   0.05258   0.01276              no
+    spot   noise     scan robust=True               5.442   5.315  17.17   0.02218   0.007476             yes
+    spot   partial   scan one_sided=True            18.11   4.405  14.23   0.2666    0.1529     0.01124   no
+    spot   partial   scan one_sided, trimmed        14.25   2.634  8.511   0.2659    0.1534     0.01172   no
+    spot   sampled   scan (defaults)                9.521   9.539  30.82   0.03894   0.008907             no
+    spot   surface   point_to_surface (defaults)    31.03   11.94  38.58   0.09532   0.01102              no
+    blob   clean     descent adam, 10 of 500 steps  8.105   405.3  3355    0.2579    0.02338              no (projected time)
+    blob   clean     scan (defaults)                24.56   7.902  65.41   0.08815   0.007537             no
+    blob   noise     scan (defaults)                8.167   7.925  65.6    0.07563   0.009771             no
+    blob   outliers  scan (defaults)                7.539   8.082  66.9    0.08709   0.008771             no
+    blob   outliers  scan robust=True               4.503   4.632  38.34   0.08808   0.007599             no
+    blob   outliers  scan robust='trimmed'          23.98   7.25   60.01   0.07513   0.007541             no
+    blob   noise     scan robust=True               4.022   4.24   35.1    0.07563   0.009771             no
+    blob   partial   scan one_sided=True            17.83   2.73   22.6    0.1514    0.04853    0.03659   no
+    blob   partial   scan one_sided, trimmed        15.54   1.721  14.25   0.2031    0.04522    0.03729   no
+    blob   sampled   scan (defaults)                7.912   7.607  62.97   0.09158   0.009822             no
+    blob   surface   point_to_surface (defaults)    31.62   8.86   73.34   0.2188    0.008993             no
 
     model  pairs         kd-tree s  dense jax s  dense / tree
     -----  ------------  ---------  -----------  ------------
-    spot   11714 x 5000  0.02012    2.979        148.1
-    blob   10242 x 5000  0.01863    1.9          102
+    spot   11714 x 5000  0.01343    0.717        53.38
+    blob   10242 x 5000  0.01132    0.563        49.75
 
 The defaults and `robust=True` over five known deformations (seeds 0-4; the table above is
 deformation 2 of Spot and 0 of the blob), clean clouds, bounds of the clean case:
 
     model  deformation  mean, max disp  method            s      x bind  cage      model err  chamfer / truth's  goal
     -----  -----------  --------------  ----------------  -----  ------  --------  ---------  -----------------  ----
-    spot   0            0.080, 0.220    scan (defaults)   25.65  29.33   0.01776   0.005116   0.9938             no
-    spot   0            0.080, 0.220    scan robust=True  14.61  16.7    0.01776   0.005116   0.9938             no
-    spot   1            0.080, 0.233    scan (defaults)   28.41  32.49   0.03499   0.007848   0.9994             no
-    spot   1            0.080, 0.233    scan robust=True  12.65  14.47   0.03499   0.007848   0.9994             no
-    spot   2            0.080, 0.277    scan (defaults)   26.2   29.96   0.006906  0.002299   0.9944             yes
-    spot   2            0.080, 0.277    scan robust=True  14.1   16.13   0.02565   0.007696   1.008              no
-    spot   3            0.080, 0.233    scan (defaults)   23.2   26.53   0.007007  0.002342   0.9945             yes
-    spot   3            0.080, 0.233    scan robust=True  11.51  13.16   0.0219    0.00705    1.004              no
-    spot   4            0.080, 0.212    scan (defaults)   24.76  28.31   0.01853   0.005343   0.9937             no
-    spot   4            0.080, 0.212    scan robust=True  9.687  11.08   0.01853   0.005343   0.9937             no
-    blob   0            0.080, 0.303    scan (defaults)   14.33  37.03   0.08599   0.007733   1.123              no
-    blob   0            0.080, 0.303    scan robust=True  7.174  18.54   0.08599   0.007733   1.123              no
-    blob   1            0.080, 0.279    scan (defaults)   13.29  34.35   0.0717    0.01148    1.216              no
-    blob   1            0.080, 0.279    scan robust=True  6.955  17.97   0.0717    0.01148    1.216              no
-    blob   2            0.080, 0.328    scan (defaults)   13.67  35.34   0.076     0.009413   1.141              no
-    blob   2            0.080, 0.328    scan robust=True  6.838  17.67   0.07741   0.009554   1.154              no
-    blob   3            0.080, 0.292    scan (defaults)   13.75  35.54   0.07455   0.009084   1.161              no
-    blob   3            0.080, 0.292    scan robust=True  6.941  17.94   0.07455   0.009084   1.161              no
-    blob   4            0.080, 0.291    scan (defaults)   15.23  39.37   0.08569   0.009383   1.176              no
-    blob   4            0.080, 0.291    scan robust=True  7.329  18.94   0.08569   0.009383   1.176              no
-    spot scan (defaults): goal met on 2 of 5 deformations; cage median 0.01776, worst 0.03499; model median 0.005116, worst 0.007848
-    spot scan robust=True: goal met on 0 of 5 deformations; cage median 0.0219, worst 0.03499; model median 0.00705, worst 0.007848
-    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.076, worst 0.08599; model median 0.009383, worst 0.01148
-    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07741, worst 0.08599; model median 0.009383, worst 0.01148
+    spot   0            0.080, 0.220    scan (defaults)   9.575  30.94   0.01758   0.005112   0.9937             no
+    spot   0            0.080, 0.220    scan robust=True  4.665  15.07   0.01758   0.005112   0.9937             no
+    spot   1            0.080, 0.233    scan (defaults)   9.797  31.65   0.03471   0.007841   0.9997             no
+    spot   1            0.080, 0.233    scan robust=True  5.155  16.66   0.03471   0.007841   0.9997             no
+    spot   2            0.080, 0.277    scan (defaults)   11.2   36.19   0.006906  0.002299   0.9944             yes
+    spot   2            0.080, 0.277    scan robust=True  5.395  17.43   0.02568   0.007705   1.007              no
+    spot   3            0.080, 0.233    scan (defaults)   10.67  34.46   0.007007  0.002342   0.9945             yes
+    spot   3            0.080, 0.233    scan robust=True  5.511  17.81   0.02386   0.006884   1.004              no
+    spot   4            0.080, 0.212    scan (defaults)   9.931  32.09   0.01841   0.005244   0.9936             no
+    spot   4            0.080, 0.212    scan robust=True  4.571  14.77   0.01841   0.005244   0.9936             no
+    blob   0            0.080, 0.303    scan (defaults)   7.724  63.93   0.08815   0.007537   1.126              no
+    blob   0            0.080, 0.303    scan robust=True  4.164  34.47   0.08565   0.007748   1.127              no
+    blob   1            0.080, 0.279    scan (defaults)   7.653  63.35   0.07422   0.01139    1.217              no
+    blob   1            0.080, 0.279    scan robust=True  4.023  33.3    0.07422   0.01139    1.217              no
+    blob   2            0.080, 0.328    scan (defaults)   7.787  64.46   0.076     0.009413   1.141              no
+    blob   2            0.080, 0.328    scan robust=True  3.857  31.92   0.07769   0.00952    1.15               no
+    blob   3            0.080, 0.292    scan (defaults)   7.784  64.44   0.07488   0.009074   1.16               no
+    blob   3            0.080, 0.292    scan robust=True  3.897  32.25   0.07488   0.009074   1.16               no
+    blob   4            0.080, 0.291    scan (defaults)   7.672  63.51   0.08516   0.009129   1.177              no
+    blob   4            0.080, 0.291    scan robust=True  3.906  32.33   0.08516   0.009129   1.177              no
+    spot scan (defaults): goal met on 2 of 5 deformations; cage median 0.01758, worst 0.03471; model median 0.005112, worst 0.007841
+    spot scan robust=True: goal met on 0 of 5 deformations; cage median 0.02386, worst 0.03471; model median 0.006884, worst 0.007841
+    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.076, worst 0.08815; model median 0.009129, worst 0.01139
+    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07769, worst 0.08565; model median 0.009129, worst 0.01139
 """
 
 from __future__ import annotations
