@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -247,7 +249,7 @@ def test_scan_outliers_need_robust(scan_case):
     assert plain_err[1] > 2 * model_err  # without a robust penalty the outliers pull the model
     # the robust restart runs the same stages with Geman-McClure residuals and keeps the cage with the lower
     # plain loss. Outliers count in the plain loss, so here it keeps the plain cage: robust=True is the cure
-    restart = fit.ScanSchedule(rigidity=(1.0, 0.0), samples=(None, None), plane=(1000.0, 0.0), iterations=5)
+    restart = dataclasses.replace(schedule, robust_restart=True)
     for tgt in (target, cloud):
         runs = [fit.fit_cage(binding, tgt, loss="chamfer", solver=schedule),
                 fit.fit_cage(binding, tgt, loss="chamfer", solver=schedule, robust=True)]

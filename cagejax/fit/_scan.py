@@ -192,6 +192,10 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
     floor = float(data.robust_scale)
     u0 = u
 
+    def match(d, u, plane, robust_scales=True):
+        return _match(d, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, normals,
+                      plane, robust_scales)
+
     def run_stages(robust_scales: bool):
         rng = np.random.default_rng(schedule.seed + 1)
         u = u0
@@ -206,14 +210,12 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
             weights = dict(data.weights, rigidity=base_rigidity + jnp.asarray(stage_rigidity, dtype=dtype))
             stage = eqx.tree_at(lambda d: (d.binding, d.weights), data, (stage_binding, weights))
             for _ in range(schedule.iterations):
-                stage = _match(stage, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params,
-                               normals, plane, robust_scales)
+                stage = match(stage, u, plane, robust_scales)
                 u, history, terms, _, _ = optimize(stage_loss_fn, u, stage, lbfgs, schedule.inner_steps)
                 histories.append(history)
                 term_histories.append(terms)
         # the loss asked for, at fresh matches without the stages' point-to-plane terms
-        final_data = _match(final_base, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params,
-                            normals, 0.0)
+        final_data = match(final_base, u, 0.0)
         final, final_terms = loss_fn(u, final_data)
         history = jnp.concatenate(histories)
         terms = {k: jnp.concatenate([t[k] for t in term_histories]) for k in term_histories[0]}
