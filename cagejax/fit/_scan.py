@@ -13,11 +13,13 @@ cage, under large deformations.
    libigl's AABB tree over the target triangles), then `inner_steps` L-BFGS steps on the loss
    with those matches fixed (one jitted `lax.scan`; the matched distances are differentiated).
 
-The stiff prior first recovers the large, smooth part of the deformation, where nearest
-neighbours are still far from their true partners and a free descent falls into a wrong local
-minimum; the weaker priors then let the cage fit details; the last, free stage removes the bias
-of the prior. Point-to-plane terms (both ways) let the matches slide along the surface; the last
-stage weighs them less, so that the plain distances stop the model sliding. Robust penalties
+The stiff prior first recovers the large, smooth part of the deformation, where nearest neighbours
+are still far from their true partners and a free descent falls into a wrong local minimum; the
+weaker priors then let the cage fit details. The last stage keeps a weak prior rather than freeing
+the vertices: a cloud does not determine the cage directions that barely move the model (a vertex
+whose largest weight on it is 0.006 moves it about 170 times less than itself), and free vertices
+drift along them. Point-to-plane terms (both ways) let the matches slide along the surface; the
+last stage weighs them less, so that the plain distances stop the model sliding. Robust penalties
 rescale with the residuals at each matching: `robust_scale` is `max(floor, factor * median
 residual)`.
 """
@@ -48,7 +50,11 @@ class ScanSchedule(eqx.Module):
     - `align_iterations`: trimmed-ICP iterations of the pre-alignment; `align_trim`: the
       fraction of worst matches it ignores.
     - `rigidity`: the ARAP weight of each stage (added to `fit_cage`'s `rigidity`). Default
-      `(1, 0.1, 0.01, 1e-3, 1e-4, 0)`: from nearly rigid one-rings to free vertices.
+      `(1, 0.1, 0.01, 1e-3, 1e-3, 1e-4)`: from nearly rigid one-rings to a weak prior. Over five
+      Spot deformations (`bench_fitting.py`) it meets the goal on four, against two when the
+      last two stages were `(1e-4, 0)` (free vertices at the end): there the model ended at
+      0.0051-0.0078 of the diagonal, now 0.0022-0.0043 on the four; a last weight of 3e-4
+      (or 1e-3 in all three last stages) biases the fit toward the rest shape and loses one (all).
     - `samples`: model points per stage (`None`: all), coarse to fine.
     - `plane`: weight per stage of a point-to-plane term (Chen & Medioni 1992) added to each
       squared residual of two-sided `chamfer`, `|d|^2 + plane (d . n)^2`: for the model-to-target
@@ -81,7 +87,7 @@ class ScanSchedule(eqx.Module):
     align: str = eqx.field(static=True, default="similarity")
     align_iterations: int = eqx.field(static=True, default=30)
     align_trim: float = eqx.field(static=True, default=0.1)
-    rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 1e-4, 0.0))
+    rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 1e-3, 1e-4))
     samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None, None))
     plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 1000.0, 10.0))
     iterations: int = eqx.field(static=True, default=10)
