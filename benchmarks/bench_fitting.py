@@ -32,69 +32,69 @@ is the objective's (a cloud of 5,000 of the model's vertices), not the solver's.
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
-Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.31 s, blob 0.12 s; this VM's
-speed varies from run to run: 0.52-0.87 s for the same Spot bind in other runs, where the scan fits
-took 23-28 s instead of 10-12 s):
+Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.42 s, blob 0.11 s; this VM's
+speed varies from run to run: 0.31-0.87 s for the same Spot bind in other runs, with the scan fits
+taking 10-28 s):
 
     model  target    method                         cold s  s      x bind  cage      model err  seen err  goal
     -----  --------  -----------------------------  ------  -----  ------  --------  ---------  --------  -------------------
-    spot   clean     descent adam, 10 of 500 steps  9.998   499.9  1615    0.1813    0.07514              no (projected time)
-    spot   clean     scan (defaults)                30.81   11.77  38.01   0.006906  0.002299             yes
-    spot   noise     scan (defaults)                12.9    11.64  37.6    0.02098   0.007696             yes
-    spot   outliers  scan (defaults)                11.19   10.59  34.21   0.5407    0.2031               no
-    spot   outliers  scan robust=True               5.925   5.497  17.76   0.02652   0.00748              yes
-    spot   outliers  scan robust='trimmed'          26.23   9.558  30.88   0.05258   0.01276              no
-    spot   noise     scan robust=True               5.442   5.315  17.17   0.02218   0.007476             yes
-    spot   partial   scan one_sided=True            18.11   4.405  14.23   0.2666    0.1529     0.01124   no
-    spot   partial   scan one_sided, trimmed        14.25   2.634  8.511   0.2659    0.1534     0.01172   no
-    spot   sampled   scan (defaults)                9.521   9.539  30.82   0.03894   0.008907             no
-    spot   surface   point_to_surface (defaults)    31.03   11.94  38.58   0.09532   0.01102              no
-    blob   clean     descent adam, 10 of 500 steps  8.105   405.3  3355    0.2579    0.02338              no (projected time)
-    blob   clean     scan (defaults)                24.56   7.902  65.41   0.08815   0.007537             no
-    blob   noise     scan (defaults)                8.167   7.925  65.6    0.07563   0.009771             no
-    blob   outliers  scan (defaults)                7.539   8.082  66.9    0.08709   0.008771             no
-    blob   outliers  scan robust=True               4.503   4.632  38.34   0.08808   0.007599             no
-    blob   outliers  scan robust='trimmed'          23.98   7.25   60.01   0.07513   0.007541             no
-    blob   noise     scan robust=True               4.022   4.24   35.1    0.07563   0.009771             no
-    blob   partial   scan one_sided=True            17.83   2.73   22.6    0.1514    0.04853    0.03659   no
-    blob   partial   scan one_sided, trimmed        15.54   1.721  14.25   0.2031    0.04522    0.03729   no
-    blob   sampled   scan (defaults)                7.912   7.607  62.97   0.09158   0.009822             no
-    blob   surface   point_to_surface (defaults)    31.62   8.86   73.34   0.2188    0.008993             no
+    spot   clean     descent adam, 10 of 500 steps  13.24   661.9  1586    0.1813    0.07514              no (projected time)
+    spot   clean     scan (defaults)                32.86   11.15  26.71   0.005549  0.002163             yes
+    spot   noise     scan (defaults)                11.56   10.2   24.43   0.01774   0.006041             yes
+    spot   outliers  scan (defaults)                9.783   10.86  26.03   0.4865    0.1928               no
+    spot   outliers  scan robust=True               5.461   5.072  12.15   0.02476   0.007627             yes
+    spot   outliers  scan robust='trimmed'          22.97   9.078  21.75   0.0517    0.0194               no
+    spot   noise     scan robust=True               6.313   6.511  15.6    0.02101   0.007442             yes
+    spot   partial   scan one_sided=True            16.9    4.173  10      0.2633    0.15       0.00997   no
+    spot   partial   scan one_sided, trimmed        15.04   2.829  6.78    0.2644    0.1524     0.01206   no
+    spot   sampled   scan (defaults)                9.771   9.836  23.57   0.03211   0.008162             no
+    spot   surface   point_to_surface (defaults)    33.25   12.99  31.12   0.07305   0.009955             no
+    blob   clean     descent adam, 10 of 500 steps  8.011   400.6  3702    0.2579    0.02338              no (projected time)
+    blob   clean     scan (defaults)                23.14   8.808  81.39   0.08444   0.007903             no
+    blob   noise     scan (defaults)                8.853   9.22   85.2    0.07568   0.009508             no
+    blob   outliers  scan (defaults)                8.354   8.263  76.36   0.08507   0.007626             no
+    blob   outliers  scan robust=True               4.28    4.404  40.7    0.08507   0.007626             no
+    blob   outliers  scan robust='trimmed'          22.73   7.557  69.84   0.0741    0.007736             no
+    blob   noise     scan robust=True               3.971   3.99   36.87   0.07532   0.009524             no
+    blob   partial   scan one_sided=True            13.98   2.328  21.52   0.1449    0.04544    0.03598   no
+    blob   partial   scan one_sided, trimmed        15.22   1.913  17.68   0.1441    0.04508    0.03677   no
+    blob   sampled   scan (defaults)                7.85    8.908  82.32   0.07969   0.009698             no
+    blob   surface   point_to_surface (defaults)    37.28   11.1   102.6   0.1298    0.009102             no
 
     model  pairs         kd-tree s  dense jax s  dense / tree
     -----  ------------  ---------  -----------  ------------
-    spot   11714 x 5000  0.01343    0.717        53.38
-    blob   10242 x 5000  0.01132    0.563        49.75
+    spot   11714 x 5000  0.01485    0.8583       57.81
+    blob   10242 x 5000  0.01164    0.568        48.78
 
 The defaults and `robust=True` over five known deformations (seeds 0-4; the table above is
 deformation 2 of Spot and 0 of the blob), clean clouds, bounds of the clean case:
 
     model  deformation  mean, max disp  method            s      x bind  cage      model err  chamfer / truth's  goal
     -----  -----------  --------------  ----------------  -----  ------  --------  ---------  -----------------  ----
-    spot   0            0.080, 0.220    scan (defaults)   9.575  30.94   0.01758   0.005112   0.9937             no
-    spot   0            0.080, 0.220    scan robust=True  4.665  15.07   0.01758   0.005112   0.9937             no
-    spot   1            0.080, 0.233    scan (defaults)   9.797  31.65   0.03471   0.007841   0.9997             no
-    spot   1            0.080, 0.233    scan robust=True  5.155  16.66   0.03471   0.007841   0.9997             no
-    spot   2            0.080, 0.277    scan (defaults)   11.2   36.19   0.006906  0.002299   0.9944             yes
-    spot   2            0.080, 0.277    scan robust=True  5.395  17.43   0.02568   0.007705   1.007              no
-    spot   3            0.080, 0.233    scan (defaults)   10.67  34.46   0.007007  0.002342   0.9945             yes
-    spot   3            0.080, 0.233    scan robust=True  5.511  17.81   0.02386   0.006884   1.004              no
-    spot   4            0.080, 0.212    scan (defaults)   9.931  32.09   0.01841   0.005244   0.9936             no
-    spot   4            0.080, 0.212    scan robust=True  4.571  14.77   0.01841   0.005244   0.9936             no
-    blob   0            0.080, 0.303    scan (defaults)   7.724  63.93   0.08815   0.007537   1.126              no
-    blob   0            0.080, 0.303    scan robust=True  4.164  34.47   0.08565   0.007748   1.127              no
-    blob   1            0.080, 0.279    scan (defaults)   7.653  63.35   0.07422   0.01139    1.217              no
-    blob   1            0.080, 0.279    scan robust=True  4.023  33.3    0.07422   0.01139    1.217              no
-    blob   2            0.080, 0.328    scan (defaults)   7.787  64.46   0.076     0.009413   1.141              no
-    blob   2            0.080, 0.328    scan robust=True  3.857  31.92   0.07769   0.00952    1.15               no
-    blob   3            0.080, 0.292    scan (defaults)   7.784  64.44   0.07488   0.009074   1.16               no
-    blob   3            0.080, 0.292    scan robust=True  3.897  32.25   0.07488   0.009074   1.16               no
-    blob   4            0.080, 0.291    scan (defaults)   7.672  63.51   0.08516   0.009129   1.177              no
-    blob   4            0.080, 0.291    scan robust=True  3.906  32.33   0.08516   0.009129   1.177              no
-    spot scan (defaults): goal met on 2 of 5 deformations; cage median 0.01758, worst 0.03471; model median 0.005112, worst 0.007841
-    spot scan robust=True: goal met on 0 of 5 deformations; cage median 0.02386, worst 0.03471; model median 0.006884, worst 0.007841
-    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.076, worst 0.08815; model median 0.009129, worst 0.01139
-    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07769, worst 0.08565; model median 0.009129, worst 0.01139
+    spot   0            0.080, 0.220    scan (defaults)   11.65  27.92   0.0145    0.003763   0.9943             yes
+    spot   0            0.080, 0.220    scan robust=True  5.67   13.59   0.0145    0.003763   0.9943             yes
+    spot   1            0.080, 0.233    scan (defaults)   11.04  26.44   0.03062   0.007394   1.004              no
+    spot   1            0.080, 0.233    scan robust=True  5.257  12.6    0.03062   0.007394   1.004              no
+    spot   2            0.080, 0.277    scan (defaults)   10.29  24.65   0.005549  0.002163   0.9951             yes
+    spot   2            0.080, 0.277    scan robust=True  5.308  12.72   0.024     0.007752   1.009              no
+    spot   3            0.080, 0.233    scan (defaults)   10.22  24.48   0.005118  0.002213   0.9945             yes
+    spot   3            0.080, 0.233    scan robust=True  4.936  11.83   0.02107   0.007107   1.005              no
+    spot   4            0.080, 0.212    scan (defaults)   9.809  23.5    0.01559   0.004332   0.9943             yes
+    spot   4            0.080, 0.212    scan robust=True  6.118  14.66   0.01559   0.004332   0.9943             yes
+    blob   0            0.080, 0.303    scan (defaults)   9.595  88.67   0.08444   0.007903   1.136              no
+    blob   0            0.080, 0.303    scan robust=True  5.455  50.41   0.08444   0.007903   1.136              no
+    blob   1            0.080, 0.279    scan (defaults)   8.68   80.21   0.07021   0.01161    1.222              no
+    blob   1            0.080, 0.279    scan robust=True  3.932  36.33   0.07021   0.01161    1.222              no
+    blob   2            0.080, 0.328    scan (defaults)   7.783  71.93   0.0747    0.009452   1.154              no
+    blob   2            0.080, 0.328    scan robust=True  3.99   36.87   0.07613   0.009269   1.157              no
+    blob   3            0.080, 0.292    scan (defaults)   7.508  69.38   0.06833   0.008808   1.167              no
+    blob   3            0.080, 0.292    scan robust=True  3.776  34.89   0.06833   0.008808   1.167              no
+    blob   4            0.080, 0.291    scan (defaults)   7.856  72.6    0.08152   0.009342   1.186              no
+    blob   4            0.080, 0.291    scan robust=True  3.961  36.6    0.08152   0.009342   1.186              no
+    spot scan (defaults): goal met on 4 of 5 deformations; cage median 0.0145, worst 0.03062; model median 0.003763, worst 0.007394
+    spot scan robust=True: goal met on 2 of 5 deformations; cage median 0.02107, worst 0.03062; model median 0.007107, worst 0.007752
+    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.0747, worst 0.08444; model median 0.009342, worst 0.01161
+    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07613, worst 0.08444; model median 0.009269, worst 0.01161
 """
 
 from __future__ import annotations
