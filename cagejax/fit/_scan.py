@@ -63,9 +63,9 @@ class ScanSchedule(eqx.Module):
       the surface but leaves the model free to slide within it; the last stage lowers it so that
       the plain distances pin that sliding down. Default `(1000, 1000, 1000, 100, 1000, 10)`:
       on Spot with a 5,000-point cloud (`bench_fitting.py`, deformation 2) the posed model ends
-      0.0023 of the diagonal from the true one (largest cage-vertex error 0.0069); a last stage at 1000 left
-      0.0074 (0.016), almost all of it sliding along the surface; at 0 (the Chamfer distance
-      itself) 0.0068 (0.017).
+      0.0022 of the diagonal from the true one (largest cage-vertex error 0.0055); a last stage
+      at 1000 left 0.0076 (0.023), almost all of it sliding along the surface; at 0 (the
+      Chamfer distance itself) 0.0071 (0.018).
     - `iterations`: nearest-neighbour matchings per stage; `inner_steps`: L-BFGS steps between
       matchings.
     - `robust_factor`: robust scale over the median residual, per direction of the matches
