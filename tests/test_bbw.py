@@ -123,11 +123,30 @@ def test_progress_bar_over_handles(capsys):
     np.testing.assert_array_equal(binding.weights, quiet.weights)
 
 
-def test_point_handles():
+def _interior_handle(V, T, where):
+    """A point strictly inside the mesh on an interior tet face, edge or vertex (or inside a tet)."""
+    from cagejax.embedding._fem import boundary_faces
+
+    on_boundary = np.zeros(len(V), dtype=bool)
+    on_boundary[boundary_faces(T).ravel()] = True
+    inner = T[~on_boundary[T].any(axis=1)]  # tets with no corner on the boundary
+    if where == "vertex":
+        return V[inner[0, 0]]
+    k = {"tet": 4, "face": 3, "edge": 2}[where]
+    return V[inner[0, :k]].mean(axis=0)
+
+
+@pytest.mark.parametrize("where", ["tet", "face", "edge", "vertex"])
+def test_point_handles(where):
+    """A handle may lie anywhere strictly inside the embedding, also on a tet face, an edge or a
+    vertex of it (which of these a given point is depends on the mesh)."""
     c = cage("cube")
-    handle = np.array([[0.1, 0.2, -0.1]])
+    V, T = tet_mesh("cube")
+    handle = _interior_handle(V, T, where)[None]
     x = np.random.default_rng(4).uniform(-0.8, 0.8, (20, 3))
-    binding = cj.bind(np.concatenate([x, handle]), c, method="bbw", embedding=tet_mesh("cube"), handles=handle)
+    binding = cj.bind(np.concatenate([x, handle]), c, method="bbw", embedding=(V, T), handles=handle)
+    n_added = len(binding.extra["tet_vertices"]) - len(V)
+    assert n_added == (0 if where == "vertex" else 1)
     W = np.asarray(binding.weights)
     assert W.shape == (21, 9)
     np.testing.assert_allclose(W[-1], np.eye(9)[8], atol=1e-12)  # Kronecker at the handle

@@ -303,8 +303,13 @@ def test_prepare_embedding_errors():
         emb.prepare_embedding(c, (V * 0.5, T))
     with pytest.raises(emb.EmbeddingError, match="embedding must be"):
         emb.prepare_embedding(c, V)
-    with pytest.raises(emb.EmbeddingError, match="not strictly inside"):
+    with pytest.raises(emb.EmbeddingError, match="outside the embedding"):
         emb.prepare_embedding(c, (V, T), handles=[[5.0, 0, 0]])
+    for on_boundary in ([1.0, 0.2, -0.1], [1.0, 1.0, 0.3], list(c.vertices[0])):  # a face, an edge, a corner
+        with pytest.raises(emb.EmbeddingError, match="on the boundary of the embedding"):
+            emb.prepare_embedding(c, (V, T), handles=[on_boundary])
+    with pytest.raises(emb.EmbeddingError, match="coincides with another handle"):
+        emb.prepare_embedding(c, (V, T), handles=[[0.1, 0.2, -0.1], [0.1, 0.2, -0.1]])
 
 
 def _tetgen_like(deviation):

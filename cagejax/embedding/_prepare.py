@@ -12,6 +12,7 @@ from .._cage import Cage
 from .._registry import Method, MethodProperties, Option, choice, real, register
 from ._boundary import DEFAULT_BOUNDARY_TOL, boundary_conditions, check_boundary_covered, conform_embedding
 from ._errors import EmbeddingError
+from ._fem import boundary_faces
 from ._locate import locate
 from ._tetrahedralize import _split_at, tetrahedralize
 
@@ -30,9 +31,9 @@ def prepare_embedding(
 
     `embedding` is `None` (mesh with `tetrahedralize`) or a given `(tet_vertices, tets)`, made
     to conform to the cage by `conform_embedding` (`boundary_tol`); extra
-    point `handles (h, 3)` strictly inside are inserted as mesh vertices (tets split around them)
-    and get Kronecker columns `c .. c + h - 1`. Checks that every cage vertex is a mesh vertex
-    and every boundary vertex is on the cage.
+    point `handles (h, 3)` strictly inside the mesh (anywhere but on its boundary) become mesh
+    vertices (`insert_handle`) and get Kronecker columns `c .. c + h - 1`. Checks that every
+    cage vertex is a mesh vertex and every boundary vertex is on the cage.
 
     **Returns:** `(tet_vertices, tets, boundary_indices, boundary_values (b, c + h))`.
     """
@@ -46,13 +47,9 @@ def prepare_embedding(
         H = np.asarray(handles, dtype=np.float64).reshape(-1, 3)
         ids = []
         for h in H:
-            try:
-                _, lam = locate(h[None, :], V, T, rel_tol=0.0)
-            except EmbeddingError:
-                lam = np.zeros((1, 4))
-            if lam.min() <= 1e-9:
-                raise EmbeddingError(f"handle {h.tolist()} is not strictly inside the embedding")
-            V, T, q = _split_at(V, T, h)
+            V, T, q = insert_handle(V, T, h)
+            if q in ids:
+                raise EmbeddingError(f"handle {h.tolist()} coincides with another handle")
             ids.append(q)
         handle_ids = np.asarray(ids, dtype=np.int64)
     bi, bv = boundary_conditions(V, T, cage, rel_tol=rel_tol)
@@ -68,6 +65,23 @@ def prepare_embedding(
         order = np.argsort(bi)
         bi, bv = bi[order], bv[order]
     return V, T, bi, bv
+
+
+def insert_handle(V: np.ndarray, T: np.ndarray, h: np.ndarray, eps: float = 1e-9):
+    """Make the point `h` a vertex of the tet mesh: `(V, T, index)`. The tets whose closure
+    contains it are split around it (1-to-4 inside a tet, around the face or the edge it lies on);
+    an interior vertex it coincides with is used as it is. Raises `EmbeddingError` for a point
+    outside the mesh or on its boundary (barycentric tolerance `eps`)."""
+    try:
+        t, lam = locate(h[None, :], V, T, rel_tol=0.0)
+    except EmbeddingError:
+        raise EmbeddingError(f"handle {h.tolist()} is outside the embedding") from None
+    corners = np.sort(T[t[0]][lam[0] > eps])  # the smallest face of the tet that contains h
+    if np.any(np.isin(boundary_faces(T), corners).sum(axis=1) == len(corners)):  # on a boundary face
+        raise EmbeddingError(f"handle {h.tolist()} is on the boundary of the embedding, not inside it")
+    if len(corners) == 1:
+        return V, T, int(corners[0])
+    return _split_at(V, T, h, rel_eps=eps)
 
 
 def _embedding_pair(v) -> bool:
