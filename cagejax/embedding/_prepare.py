@@ -46,8 +46,9 @@ def prepare_embedding(
     if handles is not None:
         H = np.asarray(handles, dtype=np.float64).reshape(-1, 3)
         ids = []
+        boundary = boundary_faces(T)  # splits strictly inside the mesh leave its boundary as it is
         for h in H:
-            V, T, q = insert_handle(V, T, h)
+            V, T, q = insert_handle(V, T, h, boundary)
             if q in ids:
                 raise EmbeddingError(f"handle {h.tolist()} coincides with another handle")
             ids.append(q)
@@ -67,17 +68,20 @@ def prepare_embedding(
     return V, T, bi, bv
 
 
-def insert_handle(V: np.ndarray, T: np.ndarray, h: np.ndarray, eps: float = 1e-9):
+def insert_handle(V: np.ndarray, T: np.ndarray, h: np.ndarray, boundary: np.ndarray | None = None,
+                  eps: float = 1e-9):
     """Make the point `h` a vertex of the tet mesh: `(V, T, index)`. The tets whose closure
     contains it are split around it (1-to-4 inside a tet, around the face or the edge it lies on);
     an interior vertex it coincides with is used as it is. Raises `EmbeddingError` for a point
-    outside the mesh or on its boundary (barycentric tolerance `eps`)."""
+    outside the mesh or on its boundary (barycentric tolerance `eps`). `boundary`: the mesh's
+    `boundary_faces(T)`, if already known."""
     try:
         t, lam = locate(h[None, :], V, T, rel_tol=0.0)
     except EmbeddingError:
         raise EmbeddingError(f"handle {h.tolist()} is outside the embedding") from None
     corners = np.sort(T[t[0]][lam[0] > eps])  # the smallest face of the tet that contains h
-    if np.any(np.isin(boundary_faces(T), corners).sum(axis=1) == len(corners)):  # on a boundary face
+    boundary = boundary_faces(T) if boundary is None else boundary
+    if np.any(np.isin(boundary, corners).sum(axis=1) == len(corners)):  # on a boundary face
         raise EmbeddingError(f"handle {h.tolist()} is on the boundary of the embedding, not inside it")
     if len(corners) == 1:
         return V, T, int(corners[0])
