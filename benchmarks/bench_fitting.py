@@ -165,10 +165,22 @@ def chamfer(points: np.ndarray, cloud: np.ndarray) -> float:
     return float(np.mean(cKDTree(cloud).query(points)[0] ** 2) + np.mean(cKDTree(points).query(cloud)[0] ** 2))
 
 
+def surface_hausdorff(a: np.ndarray, b: np.ndarray, faces: np.ndarray) -> float:
+    """Symmetric Hausdorff distance between two poses `a`, `b` of one triangle mesh as surfaces:
+    each one's vertices to the other's triangles (libigl's AABB tree). Unlike the distance between
+    the vertex sets it does not see the model sliding along its own surface."""
+    import igl
+
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    a, b = np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64)
+    return float(np.sqrt(max(igl.point_mesh_squared_distance(a, b, f)[0].max(),
+                             igl.point_mesh_squared_distance(b, a, f)[0].max())))
+
+
 def models(smoke: bool):
     import trimesh
 
-    from cagejax import shapes
+    from cagejax import cages, shapes
 
     mesh, cage = shapes.spot()
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
@@ -176,10 +188,37 @@ def models(smoke: bool):
         v, f = trimesh.remesh.subdivide(v, f)
     out = [("spot", v, f, cage, 2)]
     if not smoke:
+        cv, cf = creature()
+        out.append(("creature", cv, cf, cages.generate(cv, cf, 80), 0))
         bv, bf = lumpy_blob()
         box = shapes.box(lo=(-1.45, -0.7, -0.65), hi=(1.5, 0.7, 0.78), divisions=(6, 2, 2))
         out.append(("blob", bv, bf, box, 0))
     return out
+
+
+def creature(resolution: int = 36):
+    """A four-legged creature with a neck, a head, two ears and a tail (11,462 vertices): the zero
+    level set of a smooth union (log-sum-exp minimum) of capsules, meshed by libigl's marching
+    cubes. Its limbs and ears are features a scan pins down, as Spot's are."""
+    import igl
+
+    capsules = [((-0.6, 0, 0), (0.6, 0, 0.05), 0.32), ((0.6, 0, 0.05), (0.95, 0, 0.35), 0.17),
+                ((0.95, 0, 0.35), (1.25, 0, 0.3), 0.19), ((1.0, 0.1, 0.5), (0.95, 0.18, 0.72), 0.05),
+                ((1.0, -0.1, 0.5), (1.05, -0.2, 0.7), 0.05), ((-0.6, 0, 0.05), (-1.15, 0, 0.45), 0.07),
+                ((0.45, 0.18, -0.1), (0.5, 0.22, -0.75), 0.1), ((0.45, -0.18, -0.1), (0.6, -0.25, -0.72), 0.1),
+                ((-0.45, 0.18, -0.1), (-0.5, 0.2, -0.75), 0.11), ((-0.45, -0.18, -0.1), (-0.42, -0.24, -0.75), 0.11)]
+    lo, hi = np.array([-1.35, -0.55, -0.95]), np.array([1.55, 0.55, 0.9])
+    axes = [np.linspace(lo[i], hi[i], int(resolution * (hi[i] - lo[i]))) for i in range(3)]
+    grid = np.stack([g.ravel(order="F") for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+    smooth = 0.08
+    field = None
+    for a, b, radius in capsules:
+        a, b = np.array(a), np.array(b)
+        t = np.clip((grid - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        d = np.linalg.norm(grid - (a + t[:, None] * (b - a)), axis=1) - radius
+        field = d if field is None else -smooth * np.logaddexp(-field / smooth, -d / smooth)
+    v, f, _ = igl.marching_cubes(field, grid, *(len(g) for g in axes), 0.0)
+    return np.asarray(v), np.asarray(f)
 
 
 def lumpy_blob():
@@ -221,7 +260,8 @@ def clouds(posed: np.ndarray, diag: float, n: int, rng):
 
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--models", default="spot,blob", help="comma-separated cases to run (spot, blob)")
+    p.add_argument("--models", default="spot,creature,blob",
+                   help="comma-separated cases to run (spot, creature, blob)")
     p.add_argument("--deformations", type=int, default=5,
                    help="known deformations (seeds 0, 1, ...) of each model for the table of the "
                         "defaults over deformations (0: skip; the smoke run uses 1)")
@@ -293,6 +333,7 @@ def main() -> None:
                 warm = time.perf_counter() - start
             cage_err = float(np.linalg.norm(res.cage_vertices - truth, axis=1).max() / diag)
             model_err = hausdorff(res.points, posed) / diag
+            surface_err = surface_hausdorff(res.points, posed, _faces) / diag
             seen_err = hausdorff(res.points[seen], posed[seen]) / diag
             bound = 1.0 if cond in ("clean", "partial", "sampled", "surface") else 2.0
             if cond == "partial":  # the unseen half is only held by the prior: the goal is for the seen half
@@ -301,7 +342,7 @@ def main() -> None:
                 ok = model_err <= 5e-3 * bound and cage_err <= 2e-2 * bound and warm <= 100 * bind_s
             row = {"model": name, "target": cond, "method": label, "cold s": cold, "s": warm,
                    "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
-                   "seen err": seen_err if cond == "partial" else "", "goal": "yes" if ok else "no"}
+                   "surface err": surface_err, "seen err": seen_err if cond == "partial" else "", "goal": "yes" if ok else "no"}
             if kw.get("solver") == "descent":
                 row["s"] = warm * 500 / kw["steps"]  # the 500-step fit, projected from the steps run
                 row["x bind"] = row["s"] / bind_s
@@ -325,13 +366,14 @@ def main() -> None:
                 warm = time.perf_counter() - start
                 cage_err = float(np.linalg.norm(res.cage_vertices - truth_k, axis=1).max() / diag)
                 model_err = hausdorff(res.points, posed_k) / diag
+                surface_err = surface_hausdorff(res.points, posed_k, _faces) / diag
                 loss_ratio = chamfer(res.points, cloud_k) / chamfer(posed_k, cloud_k)
                 ok = model_err <= 5e-3 and cage_err <= 2e-2 and warm <= 100 * bind_s
                 deformation_rows.append({
                     "model": name, "deformation": deform_seed,
                     "mean, max disp": f"{disp_k.mean():.3f}, {disp_k.max():.3f}", "method": label, "s": warm,
                     "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
-                    "chamfer / truth's": loss_ratio, "goal": "yes" if ok else "no"})
+                    "surface err": surface_err, "chamfer / truth's": loss_ratio, "goal": "yes" if ok else "no"})
                 print_table(deformation_rows[-1:])
     print()
     print_table(nn_rows)

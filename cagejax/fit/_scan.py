@@ -66,8 +66,11 @@ class ScanSchedule(eqx.Module):
       0.0022 of the diagonal from the true one (largest cage-vertex error 0.0055); a last stage
       at 1000 left 0.0076 (0.023), almost all of it sliding along the surface; at 0 (the
       Chamfer distance itself) 0.0071 (0.018).
-    - `iterations`: nearest-neighbour matchings per stage; `inner_steps`: L-BFGS steps between
-      matchings.
+    - `iterations`: nearest-neighbour matchings per stage (default 15); `inner_steps`: L-BFGS
+      steps between matchings. On a second model with features (a four-legged creature,
+      `bench_fitting.py`) 10 matchings per stage met the goal on two of five deformations, each
+      failure a local minimum that more matchings leave (15: five of five; 20 also fixes them, at
+      more time); on Spot 15 keeps the four of five of 10, at 1.5x its time.
     - `robust_factor`: robust scale over the median residual, per direction of the matches
       (default 10: a smaller scale also
       discounts the parts of the model that are still far from their targets early on, and the
@@ -90,7 +93,7 @@ class ScanSchedule(eqx.Module):
     rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 1e-3, 1e-4))
     samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None, None))
     plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 1000.0, 10.0))
-    iterations: int = eqx.field(static=True, default=10)
+    iterations: int = eqx.field(static=True, default=15)
     inner_steps: int = eqx.field(static=True, default=10)
     robust_factor: float = eqx.field(static=True, default=10.0)
     robust_restart: bool = eqx.field(static=True, default=True)
