@@ -1,6 +1,6 @@
 """Cage fitting to unordered scans: the scan solver of `fit_cage` against today's dense Adam fit.
 
-    python benchmarks/bench_fitting.py            # Spot and a blob, 5,000-point clouds
+    python benchmarks/bench_fitting.py            # Spot, a creature and a blob, 5,000-point clouds
     python benchmarks/bench_fitting.py --smoke    # seconds, for CI
 
 Cases: a model bound to its cage with MVC, deformed by a known cage (a smooth large deformation:
@@ -10,11 +10,16 @@ in random order: clean, with Gaussian noise (0.2% of the diagonal per coordinate
 them replaced by outliers uniform in the bounding box, or a partial scan (the half of the
 points on one side of a plane); `sampled` is 5,000 points uniform on the deformed surface instead
 (a scan samples the surface, not the model's vertices). Models: Spot subdivided once (11,714
-vertices, its 120-vertex cage) and a lumpy asymmetric blob (10,242 vertices, a 58-vertex box cage
-of 6 x 2 x 2 quads).
+vertices, its 120-vertex cage), a four-legged creature with a head, ears and a tail (11,462
+vertices, an 80-vertex cage from `cages.generate`), and a lumpy asymmetric blob (10,242 vertices,
+a 58-vertex box cage of 6 x 2 x 2 quads): a smooth surface with few features, where a scan fixes
+the surface but hardly its tangential motion.
 
 Errors are relative to the cage diagonal: `cage` the largest vertex error against the true cage,
-`model` the symmetric Hausdorff distance between the posed and the true deformed vertex sets.
+`model` the symmetric Hausdorff distance between the posed and the true deformed vertex sets (the
+goal's measure), `surface` that between the two posed meshes as surfaces (each one's vertices to
+the other's triangles): where `model` is well above `surface`, the fitted model has the right
+shape but slid along it.
 Times are wall seconds of a second call (compiled), `x bind` the ratio to the warm MVC bind of
 the same model measured in this run (`cold s`: the first call, with compilation). The dense
 Adam reference (`fit_cage(binding, cloud, loss="chamfer", solver="descent", optimizer="adam",
@@ -32,69 +37,93 @@ is the objective's (a cloud of 5,000 of the model's vertices), not the solver's.
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
-Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.42 s, blob 0.11 s; this VM's
-speed varies from run to run: 0.31-0.87 s for the same Spot bind in other runs, with the scan fits
-taking 10-28 s):
+Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.25 s, creature 0.31 s, blob
+0.14 s; this VM's speed varies from run to run: 0.25-0.87 s for the same Spot bind in different
+runs, with the scan fits taking 10-28 s):
 
-    model  target    method                         cold s  s      x bind  cage      model err  seen err  goal
-    -----  --------  -----------------------------  ------  -----  ------  --------  ---------  --------  -------------------
-    spot   clean     descent adam, 10 of 500 steps  13.24   661.9  1586    0.1813    0.07514              no (projected time)
-    spot   clean     scan (defaults)                32.86   11.15  26.71   0.005549  0.002163             yes
-    spot   noise     scan (defaults)                11.56   10.2   24.43   0.01774   0.006041             yes
-    spot   outliers  scan (defaults)                9.783   10.86  26.03   0.4865    0.1928               no
-    spot   outliers  scan robust=True               5.461   5.072  12.15   0.02476   0.007627             yes
-    spot   outliers  scan robust='trimmed'          22.97   9.078  21.75   0.0517    0.0194               no
-    spot   noise     scan robust=True               6.313   6.511  15.6    0.02101   0.007442             yes
-    spot   partial   scan one_sided=True            16.9    4.173  10      0.2633    0.15       0.00997   no
-    spot   partial   scan one_sided, trimmed        15.04   2.829  6.78    0.2644    0.1524     0.01206   no
-    spot   sampled   scan (defaults)                9.771   9.836  23.57   0.03211   0.008162             no
-    spot   surface   point_to_surface (defaults)    33.25   12.99  31.12   0.07305   0.009955             no
-    blob   clean     descent adam, 10 of 500 steps  8.011   400.6  3702    0.2579    0.02338              no (projected time)
-    blob   clean     scan (defaults)                23.14   8.808  81.39   0.08444   0.007903             no
-    blob   noise     scan (defaults)                8.853   9.22   85.2    0.07568   0.009508             no
-    blob   outliers  scan (defaults)                8.354   8.263  76.36   0.08507   0.007626             no
-    blob   outliers  scan robust=True               4.28    4.404  40.7    0.08507   0.007626             no
-    blob   outliers  scan robust='trimmed'          22.73   7.557  69.84   0.0741    0.007736             no
-    blob   noise     scan robust=True               3.971   3.99   36.87   0.07532   0.009524             no
-    blob   partial   scan one_sided=True            13.98   2.328  21.52   0.1449    0.04544    0.03598   no
-    blob   partial   scan one_sided, trimmed        15.22   1.913  17.68   0.1441    0.04508    0.03677   no
-    blob   sampled   scan (defaults)                7.85    8.908  82.32   0.07969   0.009698             no
-    blob   surface   point_to_surface (defaults)    37.28   11.1   102.6   0.1298    0.009102             no
+    model     target    method                         cold s  s      x bind  cage      model err  surface err  seen err  goal
+    --------  --------  -----------------------------  ------  -----  ------  --------  ---------  -----------  --------  -------------------
+    spot      clean     descent adam, 10 of 500 steps  8.564   428.2  1745    0.1813    0.07514    0.07485                no (projected time)
+    spot      clean     scan (defaults)                32.8    17.97  73.22   0.005304  0.002216   0.00131                yes
+    spot      noise     scan (defaults)                17.01   15.48  63.05   0.01614   0.006615   0.003289               yes
+    spot      outliers  scan (defaults)                14.47   15.26  62.16   0.9503    0.2111     0.2111                 no
+    spot      outliers  scan robust=True               9.276   8.772  35.74   0.004565  0.002047   0.00113                yes
+    spot      outliers  scan robust='trimmed'          27.98   12.83  52.27   0.02536   0.007455   0.001817               yes
+    spot      noise     scan robust=True               8.086   6.998  28.51   0.01683   0.006642   0.003273               yes
+    spot      partial   scan one_sided=True            16.62   6.812  27.75   0.258     0.1481     0.148        0.009462  no
+    spot      partial   scan one_sided, trimmed        14.95   3.585  14.61   0.263     0.1508     0.1508       0.0121    no
+    spot      sampled   scan (defaults)                15.75   16.08  65.51   0.03057   0.008367   0.008347               no
+    spot      surface   point_to_surface (defaults)    37.28   16.06  65.43   0.07452   0.008257   0.006404               no
+    creature  clean     descent adam, 10 of 500 steps  9.075   453.7  1485    0.2396    0.09256    0.09247                no (projected time)
+    creature  clean     scan (defaults)                28.25   12.88  42.17   0.006076  0.003149   0.001153               yes
+    creature  noise     scan (defaults)                13.58   12.88  42.15   0.01817   0.006901   0.004072               yes
+    creature  outliers  scan (defaults)                14.54   15.27  50      1.153     0.2027     0.2027                 no
+    creature  outliers  scan robust=True               8.309   8.371  27.4    0.008785  0.004837   0.0007978              yes
+    creature  outliers  scan robust='trimmed'          25.27   11.06  36.2    0.0136    0.005586   0.0008466              yes
+    creature  noise     scan robust=True               7.671   6.655  21.79   0.01817   0.006901   0.004072               yes
+    creature  partial   scan one_sided=True            15.17   4.038  13.22   0.3248    0.1326     0.1326       0.08032   no
+    creature  partial   scan one_sided, trimmed        14.5    3.481  11.4    0.2603    0.1031     0.103        0.05922   no
+    creature  sampled   scan (defaults)                12.95   13.83  45.29   0.01447   0.005465   0.003508               no
+    creature  surface   point_to_surface (defaults)    35.15   15.02  49.17   0.04369   0.007644   0.003279               no
+    blob      clean     descent adam, 10 of 500 steps  8.759   438    3203    0.2579    0.02338    0.02266                no (projected time)
+    blob      clean     scan (defaults)                26.84   10.82  79.12   0.07252   0.007663   0.0005547              no
+    blob      noise     scan (defaults)                10.77   13.12  95.97   0.07485   0.009887   0.001253               no
+    blob      outliers  scan (defaults)                14.07   14.64  107     0.0699    0.007494   0.0005633              no
+    blob      outliers  scan robust=True               7.872   7.071  51.7    0.0699    0.007494   0.0005633              no
+    blob      outliers  scan robust='trimmed'          25.79   12.76  93.29   0.07696   0.007682   0.0005992              no
+    blob      noise     scan robust=True               6.004   5.723  41.85   0.0728    0.009813   0.001164               no
+    blob      partial   scan one_sided=True            15.74   3.777  27.62   0.1448    0.04529    0.04525      0.03625   no
+    blob      partial   scan one_sided, trimmed        16.37   2.795  20.44   0.1395    0.04139    0.04134      0.03233   no
+    blob      sampled   scan (defaults)                11.43   11.05  80.79   0.06891   0.009691   0.0004273              no
+    blob      surface   point_to_surface (defaults)    32.64   13.31  97.32   0.1138    0.009477   0.005374               no
 
-    model  pairs         kd-tree s  dense jax s  dense / tree
-    -----  ------------  ---------  -----------  ------------
-    spot   11714 x 5000  0.01485    0.8583       57.81
-    blob   10242 x 5000  0.01164    0.568        48.78
+    model     pairs         kd-tree s  dense jax s  dense / tree
+    --------  ------------  ---------  -----------  ------------
+    spot      11714 x 5000  0.01256    0.6444       51.28
+    creature  11462 x 5000  0.01214    0.7265       59.85
+    blob      10242 x 5000  0.01186    0.5949       50.15
 
 The defaults and `robust=True` over five known deformations (seeds 0-4; the table above is
-deformation 2 of Spot and 0 of the blob), clean clouds, bounds of the clean case:
+deformation 2 of Spot and 0 of the creature and the blob), clean clouds, bounds of the clean case:
 
-    model  deformation  mean, max disp  method            s      x bind  cage      model err  chamfer / truth's  goal
-    -----  -----------  --------------  ----------------  -----  ------  --------  ---------  -----------------  ----
-    spot   0            0.080, 0.220    scan (defaults)   11.65  27.92   0.0145    0.003763   0.9943             yes
-    spot   0            0.080, 0.220    scan robust=True  5.67   13.59   0.0145    0.003763   0.9943             yes
-    spot   1            0.080, 0.233    scan (defaults)   11.04  26.44   0.03062   0.007394   1.004              no
-    spot   1            0.080, 0.233    scan robust=True  5.257  12.6    0.03062   0.007394   1.004              no
-    spot   2            0.080, 0.277    scan (defaults)   10.29  24.65   0.005549  0.002163   0.9951             yes
-    spot   2            0.080, 0.277    scan robust=True  5.308  12.72   0.024     0.007752   1.009              no
-    spot   3            0.080, 0.233    scan (defaults)   10.22  24.48   0.005118  0.002213   0.9945             yes
-    spot   3            0.080, 0.233    scan robust=True  4.936  11.83   0.02107   0.007107   1.005              no
-    spot   4            0.080, 0.212    scan (defaults)   9.809  23.5    0.01559   0.004332   0.9943             yes
-    spot   4            0.080, 0.212    scan robust=True  6.118  14.66   0.01559   0.004332   0.9943             yes
-    blob   0            0.080, 0.303    scan (defaults)   9.595  88.67   0.08444   0.007903   1.136              no
-    blob   0            0.080, 0.303    scan robust=True  5.455  50.41   0.08444   0.007903   1.136              no
-    blob   1            0.080, 0.279    scan (defaults)   8.68   80.21   0.07021   0.01161    1.222              no
-    blob   1            0.080, 0.279    scan robust=True  3.932  36.33   0.07021   0.01161    1.222              no
-    blob   2            0.080, 0.328    scan (defaults)   7.783  71.93   0.0747    0.009452   1.154              no
-    blob   2            0.080, 0.328    scan robust=True  3.99   36.87   0.07613   0.009269   1.157              no
-    blob   3            0.080, 0.292    scan (defaults)   7.508  69.38   0.06833   0.008808   1.167              no
-    blob   3            0.080, 0.292    scan robust=True  3.776  34.89   0.06833   0.008808   1.167              no
-    blob   4            0.080, 0.291    scan (defaults)   7.856  72.6    0.08152   0.009342   1.186              no
-    blob   4            0.080, 0.291    scan robust=True  3.961  36.6    0.08152   0.009342   1.186              no
-    spot scan (defaults): goal met on 4 of 5 deformations; cage median 0.0145, worst 0.03062; model median 0.003763, worst 0.007394
-    spot scan robust=True: goal met on 2 of 5 deformations; cage median 0.02107, worst 0.03062; model median 0.007107, worst 0.007752
-    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.0747, worst 0.08444; model median 0.009342, worst 0.01161
-    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07613, worst 0.08444; model median 0.009269, worst 0.01161
+    model     deformation  mean, max disp  method            s      x bind  cage      model err  surface err  chamfer / truth's  goal
+    --------  -----------  --------------  ----------------  -----  ------  --------  ---------  -----------  -----------------  ----
+    spot      0            0.080, 0.220    scan (defaults)   13.59  55.39   0.009422  0.003777   0.001885     0.9942             yes
+    spot      0            0.080, 0.220    scan robust=True  6.578  26.8    0.009422  0.003777   0.001885     0.9942             yes
+    spot      1            0.080, 0.233    scan (defaults)   13.85  56.42   0.02227   0.006786   0.004233     1.003              no
+    spot      1            0.080, 0.233    scan robust=True  6.841  27.87   0.02227   0.006786   0.004233     1.003              no
+    spot      2            0.080, 0.277    scan (defaults)   13.54  55.16   0.005304  0.002216   0.00131      0.9944             yes
+    spot      2            0.080, 0.277    scan robust=True  7.119  29.01   0.02419   0.007465   0.001598     1.009              no
+    spot      3            0.080, 0.233    scan (defaults)   14.25  58.08   0.005118  0.002236   0.001307     0.9941             yes
+    spot      3            0.080, 0.233    scan robust=True  6.81   27.75   0.01861   0.007021   0.001633     1.005              no
+    spot      4            0.080, 0.212    scan (defaults)   14.27  58.14   0.009614  0.004098   0.001893     0.9939             yes
+    spot      4            0.080, 0.212    scan robust=True  7.329  29.86   0.009614  0.004098   0.001893     0.9939             yes
+    creature  0            0.080, 0.309    scan (defaults)   13.36  43.75   0.006076  0.003149   0.001153     0.9954             yes
+    creature  0            0.080, 0.309    scan robust=True  7.21   23.6    0.004584  0.002351   0.0005798    0.9957             yes
+    creature  1            0.080, 0.284    scan (defaults)   13.94  45.65   0.00433   0.001349   0.0005167    0.9961             yes
+    creature  1            0.080, 0.284    scan robust=True  7.583  24.82   0.00433   0.001349   0.0005167    0.9961             yes
+    creature  2            0.080, 0.289    scan (defaults)   15.12  49.5    0.08323   0.01517    0.01461      1.033              no
+    creature  2            0.080, 0.289    scan robust=True  7.689  25.17   0.08323   0.01517    0.01461      1.033              no
+    creature  3            0.080, 0.287    scan (defaults)   14.06  46.03   0.007938  0.002567   0.001588     0.9943             yes
+    creature  3            0.080, 0.287    scan robust=True  6.5    21.28   0.006001  0.001129   0.0006005    0.9954             yes
+    creature  4            0.080, 0.307    scan (defaults)   12.07  39.5    0.003459  0.001429   0.0005063    0.9956             yes
+    creature  4            0.080, 0.307    scan robust=True  6.356  20.81   0.003459  0.001429   0.0005063    0.9956             yes
+    blob      0            0.080, 0.303    scan (defaults)   10.84  79.27   0.07252   0.007663   0.0005547    1.113              no
+    blob      0            0.080, 0.303    scan robust=True  5.336  39.02   0.07252   0.007663   0.0005547    1.113              no
+    blob      1            0.080, 0.279    scan (defaults)   11.2   81.89   0.06141   0.01204    0.001        1.205              no
+    blob      1            0.080, 0.279    scan robust=True  5.986  43.77   0.07004   0.01159    0.001024     1.212              no
+    blob      2            0.080, 0.328    scan (defaults)   11.96  87.45   0.06887   0.009428   0.0006441    1.135              no
+    blob      2            0.080, 0.328    scan robust=True  5.92   43.29   0.06887   0.009428   0.0006441    1.135              no
+    blob      3            0.080, 0.292    scan (defaults)   12.9   94.33   0.06784   0.009126   0.0006891    1.155              no
+    blob      3            0.080, 0.292    scan robust=True  6.697  48.98   0.06784   0.009126   0.0006891    1.155              no
+    blob      4            0.080, 0.291    scan (defaults)   13.59  99.34   0.08008   0.009534   0.0006658    1.158              no
+    blob      4            0.080, 0.291    scan robust=True  5.667  41.44   0.08008   0.009534   0.0006658    1.158              no
+    spot scan (defaults): goal met on 4 of 5 deformations; cage median 0.009422, worst 0.02227; model median 0.003777, worst 0.006786
+    spot scan robust=True: goal met on 2 of 5 deformations; cage median 0.01861, worst 0.02419; model median 0.006786, worst 0.007465
+    creature scan (defaults): goal met on 4 of 5 deformations; cage median 0.006076, worst 0.08323; model median 0.002567, worst 0.01517
+    creature scan robust=True: goal met on 4 of 5 deformations; cage median 0.004584, worst 0.08323; model median 0.001429, worst 0.01517
+    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.06887, worst 0.08008; model median 0.009428, worst 0.01204
+    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07004, worst 0.08008; model median 0.009428, worst 0.01159
 """
 
 from __future__ import annotations

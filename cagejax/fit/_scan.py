@@ -67,10 +67,11 @@ class ScanSchedule(eqx.Module):
       at 1000 left 0.0076 (0.023), almost all of it sliding along the surface; at 0 (the
       Chamfer distance itself) 0.0071 (0.018).
     - `iterations`: nearest-neighbour matchings per stage (default 15); `inner_steps`: L-BFGS
-      steps between matchings. On a second model with features (a four-legged creature,
-      `bench_fitting.py`) 10 matchings per stage met the goal on two of five deformations, each
-      failure a local minimum that more matchings leave (15: five of five; 20 also fixes them, at
-      more time); on Spot 15 keeps the four of five of 10, at 1.5x its time.
+      steps between matchings. On a second model with features (a four-legged creature in an
+      80-vertex cage, `bench_fitting.py`) 10 matchings per stage met the goal on two of five
+      deformations, the other three local minima (1.04-1.34 times the true model's Chamfer
+      distance to the cloud); 15 meet it on four (the fifth at 1.03; 20 matchings recover it
+      too, at more time); on Spot 15 keeps the four of five of 10, with 1.5x the steps.
     - `robust_factor`: robust scale over the median residual, per direction of the matches
       (default 10: a smaller scale also
       discounts the parts of the model that are still far from their targets early on, and the
