@@ -198,12 +198,9 @@ def surface_hausdorff(a: np.ndarray, b: np.ndarray, faces: np.ndarray) -> float:
     """Symmetric Hausdorff distance between two poses `a`, `b` of one triangle mesh as surfaces:
     each one's vertices to the other's triangles (libigl's AABB tree). Unlike the distance between
     the vertex sets it does not see the model sliding along its own surface."""
-    import igl
+    from cagejax.fit._neighbours import SurfaceIndex
 
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    a, b = np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64)
-    return float(np.sqrt(max(igl.point_mesh_squared_distance(a, b, f)[0].max(),
-                             igl.point_mesh_squared_distance(b, a, f)[0].max())))
+    return float(np.sqrt(max(SurfaceIndex(b, faces).query(a)[0].max(), SurfaceIndex(a, faces).query(b)[0].max())))
 
 
 def models(smoke: bool):
