@@ -31,7 +31,8 @@ def prepare_embedding(
 
     `embedding` is `None` (mesh with `tetrahedralize`) or a given `(tet_vertices, tets)`, made
     to conform to the cage by `conform_embedding` (`boundary_tol`); extra
-    point `handles (h, 3)` strictly inside the mesh (anywhere but on its boundary) become mesh
+    point `handles (h, 3)` strictly inside the mesh (anywhere but on its boundary or within
+    `rel_tol` times the diagonal of the cage's surface) become mesh
     vertices (`insert_handle`) and get Kronecker columns `c .. c + h - 1`. Checks that every
     cage vertex is a mesh vertex and every boundary vertex is on the cage.
 
@@ -45,6 +46,12 @@ def prepare_embedding(
     handle_ids = np.zeros(0, dtype=np.int64)
     if handles is not None:
         H = np.asarray(handles, dtype=np.float64).reshape(-1, 3)
+        from ..cages._geometry import surface_distance
+
+        # on the cage, whether or not the mesh's boundary triangles follow the cage's edges there
+        on_cage = surface_distance(H, np.asarray(cage.vertices, np.float64), np.asarray(cage.all_triangles))
+        for h in H[on_cage <= rel_tol * cage.diagonal()][:1]:
+            raise EmbeddingError(f"handle {h.tolist()} is on the boundary of the embedding, not inside it")
         ids = []
         boundary = boundary_faces(T)  # splits strictly inside the mesh leave its boundary as it is
         for h in H:
@@ -73,10 +80,10 @@ def insert_handle(V: np.ndarray, T: np.ndarray, h: np.ndarray, boundary: np.ndar
     """Make the point `h` a vertex of the tet mesh: `(V, T, index)`. The tets whose closure
     contains it are split around it (1-to-4 inside a tet, around the face or the edge it lies on);
     an interior vertex it coincides with is used as it is. Raises `EmbeddingError` for a point
-    outside the mesh or on its boundary (barycentric tolerance `eps`). `boundary`: the mesh's
-    `boundary_faces(T)`, if already known."""
+    outside the mesh or on its boundary (tolerance `eps`, barycentric and relative to the mesh's
+    bounding-box diagonal). `boundary`: the mesh's `boundary_faces(T)`, if already known."""
     try:
-        t, lam = locate(h[None, :], V, T, rel_tol=0.0)
+        t, lam = locate(h[None, :], V, T, rel_tol=eps)  # a point on a face or an edge up to round-off
     except EmbeddingError:
         raise EmbeddingError(f"handle {h.tolist()} is outside the embedding") from None
     corners = np.sort(T[t[0]][lam[0] > eps])  # the smallest face of the tet that contains h
