@@ -302,6 +302,21 @@ def test_align_to_scan_recovers_a_similarity():
     np.testing.assert_allclose([s, *r.ravel(), *t], [1.2, *rot.ravel(), 0.1, -0.05, 0.2], atol=1e-8)
 
 
+def test_cloud_normals_of_a_sphere_and_a_moving_cloud():
+    from cagejax.fit._neighbours import MovingCloudNormals, cloud_normals
+
+    u = np.asarray(shapes.icosphere(3).vertices)
+    np.testing.assert_allclose(np.abs(np.sum(cloud_normals(u) * u, axis=1)), 1.0, atol=1e-3)
+    normals = MovingCloudNormals()
+    np.testing.assert_array_equal(normals(u), cloud_normals(u))
+    stretched = u * [1.5, 1.0, 0.7]  # the neighbours of the sphere, kept: still the ellipsoid's normals
+    exact = u / np.array([1.5, 1.0, 0.7])
+    exact /= np.linalg.norm(exact, axis=1, keepdims=True)
+    kept, fresh = (np.abs(np.sum(n * exact, axis=1)) for n in (normals(stretched), cloud_normals(stretched)))
+    assert kept.min() > 0.998 and fresh.min() > 0.99, (kept.min(), fresh.min())
+    assert normals.neighbours is not None and len(normals(u[:100])) == 100  # another cloud: new neighbours
+
+
 @pytest.mark.parametrize("loss,robust,one_sided", [("chamfer", "geman_mcclure", False), ("chamfer", "huber", True),
                                                    ("point_to_surface", "trimmed", False)])
 def test_robust_loss_gradients_match_finite_differences(setup, loss, robust, one_sided):

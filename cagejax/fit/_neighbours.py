@@ -42,12 +42,32 @@ def nearest(queries: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.nda
     return PointIndex(points).query(queries)
 
 
-def cloud_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
-    """Unit normals of a point cloud, up to sign: the least-variance direction of each point's
-    `k` nearest neighbours (Hoppe et al. 1992, Sec. 3.2)."""
+def cloud_neighbours(points: np.ndarray, k: int = 12) -> np.ndarray:
+    """`(n, k)` indices of each point's `k` nearest points (itself first)."""
     points = np.asarray(points, dtype=np.float64)
-    k = min(k, len(points))
-    _, idx = cKDTree(points).query(points, k=k, workers=1)
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    return cKDTree(points).query(points, k=min(k, len(points)), workers=1)[1]
+
+
+def cloud_normals(points: np.ndarray, k: int = 12, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """Unit normals of a point cloud, up to sign: the least-variance direction of each point's
+    `k` nearest neighbours (Hoppe et al. 1992, Sec. 3.2), or of the given `neighbours (n, k)`."""
+    points = np.asarray(points, dtype=np.float64)
+    idx = cloud_neighbours(points, k) if neighbours is None else neighbours
+    nb = points[idx]
+    nb -= nb.mean(axis=1, keepdims=True)
     _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
     return vecs[:, :, 0]
+
+
+class MovingCloudNormals:
+    """`cloud_normals` of a point set that moves a little between calls (the posed model during
+    one stage of the scan fit): the neighbours are found at the first call and kept."""
+
+    def __init__(self, k: int = 12):
+        self.k = k
+        self.neighbours = None
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        if self.neighbours is None or len(self.neighbours) != len(points):
+            self.neighbours = cloud_neighbours(points, self.k)
+        return cloud_normals(points, neighbours=self.neighbours)

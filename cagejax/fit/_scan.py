@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from .._errors import OptionError
 from .._registry import get_method
 from ._losses import Matches
-from ._neighbours import PointIndex, SurfaceIndex, cloud_normals
+from ._neighbours import MovingCloudNormals, PointIndex, SurfaceIndex, cloud_normals
 from ._optimize import make_optimizer, optimize
 
 ALIGNMENTS = ("similarity", "rigid", "translation", "none")
@@ -66,12 +66,14 @@ class ScanSchedule(eqx.Module):
       0.0022 of the diagonal from the true one (largest cage-vertex error 0.0055); a last stage
       at 1000 left 0.0076 (0.023), almost all of it sliding along the surface; at 0 (the
       Chamfer distance itself) 0.0071 (0.018).
-    - `iterations`: nearest-neighbour matchings per stage (default 15); `inner_steps`: L-BFGS
+    - `iterations`: nearest-neighbour matchings per stage (default 20); `inner_steps`: L-BFGS
       steps between matchings. On a second model with features (a four-legged creature in an
       80-vertex cage, `bench_fitting.py`) 10 matchings per stage met the goal on two of five
       deformations, the other three local minima (1.04-1.34 times the true model's Chamfer
-      distance to the cloud); 15 meet it on four (the fifth at 1.03; 20 matchings recover it
-      too, at more time); on Spot 15 keeps the four of five of 10, with 1.5x the steps.
+      distance to the cloud), 15 on four (the fifth at 1.03), 20 on all five; on Spot 10, 15
+      and 20 all meet it on four. The posed model's normals of the point-to-plane terms keep the
+      neighbours of each stage's first matching (on Spot's 11,714 points the host side of a
+      matching takes 43 ms instead of 69).
     - `robust_factor`: robust scale over the median residual, per direction of the matches
       (default 10: a smaller scale also
       discounts the parts of the model that are still far from their targets early on, and the
@@ -94,7 +96,7 @@ class ScanSchedule(eqx.Module):
     rigidity: tuple[float, ...] = eqx.field(static=True, default=(1.0, 0.1, 0.01, 1e-3, 1e-3, 1e-4))
     samples: tuple[int | None, ...] = eqx.field(static=True, default=(1000, 1000, 2000, None, None, None))
     plane: tuple[float, ...] = eqx.field(static=True, default=(1000.0, 1000.0, 1000.0, 100.0, 1000.0, 10.0))
-    iterations: int = eqx.field(static=True, default=15)
+    iterations: int = eqx.field(static=True, default=20)
     inner_steps: int = eqx.field(static=True, default=10)
     robust_factor: float = eqx.field(static=True, default=10.0)
     robust_restart: bool = eqx.field(static=True, default=True)
@@ -202,9 +204,10 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
     floor = float(data.robust_scale)
     u0 = u
 
-    def match(d, u, plane, robust_scales=True):
+    def match(d, u, plane, robust_scales=True, model_normals=None):
+        model_normals = MovingCloudNormals() if model_normals is None else model_normals
         return _match(d, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, normals,
-                      plane, robust_scales)
+                      plane, robust_scales, model_normals)
 
     def run_stages(robust_scales: bool):
         rng = np.random.default_rng(schedule.seed + 1)
@@ -219,8 +222,9 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
                 stage_binding = binding
             weights = dict(data.weights, rigidity=base_rigidity + jnp.asarray(stage_rigidity, dtype=dtype))
             stage = eqx.tree_at(lambda d: (d.binding, d.weights), data, (stage_binding, weights))
+            model_normals = MovingCloudNormals()  # the neighbours of the stage's first matching
             for _ in range(schedule.iterations):
-                stage = match(stage, u, plane, robust_scales)
+                stage = match(stage, u, plane, robust_scales, model_normals)
                 u, history, terms, _, _ = optimize(stage_loss_fn, u, stage, lbfgs, schedule.inner_steps)
                 histories.append(history)
                 term_histories.append(terms)
@@ -243,17 +247,18 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
 
 
 def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_from_params, normals, plane,
-           robust_scales=True):
-    """Nearest neighbours both ways at the current cage, the normals of the point-to-plane terms,
-    and the robust scale of each direction from its own residuals (infinite, for plain least
-    squares, unless `robust_scales`)."""
+           robust_scales, estimate_normals):
+    """Nearest neighbours both ways at the current cage, the normals of the point-to-plane terms
+    (the posed model's by `estimate_normals`, a `MovingCloudNormals`), and the robust scale of
+    each direction from its own residuals (infinite, for plain least squares, unless
+    `robust_scales`)."""
     dtype = data.rest.dtype
     x = cage_from_params(u, data)
     posed = np.asarray(_deform(data.binding, x), dtype=np.float64)
     d_back, tm = PointIndex(posed).query(target)
     use_plane = normals is not None and plane > 0
     if use_plane:
-        model_normals = cloud_normals(posed)[tm]
+        model_normals = estimate_normals(posed)[tm]
         d_back = d_back + plane * np.sum((target - posed[tm]) * model_normals, axis=1) ** 2
     r_back = np.sqrt(d_back) / scale
     sigmas = [max(floor, schedule.robust_factor * float(np.median(r_back)))] * 2
