@@ -37,93 +37,93 @@ is the objective's (a cloud of 5,000 of the model's vertices), not the solver's.
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
-Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.25 s, creature 0.31 s, blob
-0.14 s; this VM's speed varies from run to run: 0.25-0.87 s for the same Spot bind in different
+Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.28 s, creature 0.22 s, blob
+0.11 s; this VM's speed varies from run to run: 0.25-0.87 s for the same Spot bind in different
 runs, with the scan fits taking 10-28 s):
 
     model     target    method                         cold s  s      x bind  cage      model err  surface err  seen err  goal
     --------  --------  -----------------------------  ------  -----  ------  --------  ---------  -----------  --------  -------------------
-    spot      clean     descent adam, 10 of 500 steps  8.564   428.2  1745    0.1813    0.07514    0.07485                no (projected time)
-    spot      clean     scan (defaults)                32.8    17.97  73.22   0.005304  0.002216   0.00131                yes
-    spot      noise     scan (defaults)                17.01   15.48  63.05   0.01614   0.006615   0.003289               yes
-    spot      outliers  scan (defaults)                14.47   15.26  62.16   0.9503    0.2111     0.2111                 no
-    spot      outliers  scan robust=True               9.276   8.772  35.74   0.004565  0.002047   0.00113                yes
-    spot      outliers  scan robust='trimmed'          27.98   12.83  52.27   0.02536   0.007455   0.001817               yes
-    spot      noise     scan robust=True               8.086   6.998  28.51   0.01683   0.006642   0.003273               yes
-    spot      partial   scan one_sided=True            16.62   6.812  27.75   0.258     0.1481     0.148        0.009462  no
-    spot      partial   scan one_sided, trimmed        14.95   3.585  14.61   0.263     0.1508     0.1508       0.0121    no
-    spot      sampled   scan (defaults)                15.75   16.08  65.51   0.03057   0.008367   0.008347               no
-    spot      surface   point_to_surface (defaults)    37.28   16.06  65.43   0.07452   0.008257   0.006404               no
-    creature  clean     descent adam, 10 of 500 steps  9.075   453.7  1485    0.2396    0.09256    0.09247                no (projected time)
-    creature  clean     scan (defaults)                28.25   12.88  42.17   0.006076  0.003149   0.001153               yes
-    creature  noise     scan (defaults)                13.58   12.88  42.15   0.01817   0.006901   0.004072               yes
-    creature  outliers  scan (defaults)                14.54   15.27  50      1.153     0.2027     0.2027                 no
-    creature  outliers  scan robust=True               8.309   8.371  27.4    0.008785  0.004837   0.0007978              yes
-    creature  outliers  scan robust='trimmed'          25.27   11.06  36.2    0.0136    0.005586   0.0008466              yes
-    creature  noise     scan robust=True               7.671   6.655  21.79   0.01817   0.006901   0.004072               yes
-    creature  partial   scan one_sided=True            15.17   4.038  13.22   0.3248    0.1326     0.1326       0.08032   no
-    creature  partial   scan one_sided, trimmed        14.5    3.481  11.4    0.2603    0.1031     0.103        0.05922   no
-    creature  sampled   scan (defaults)                12.95   13.83  45.29   0.01447   0.005465   0.003508               no
-    creature  surface   point_to_surface (defaults)    35.15   15.02  49.17   0.04369   0.007644   0.003279               no
-    blob      clean     descent adam, 10 of 500 steps  8.759   438    3203    0.2579    0.02338    0.02266                no (projected time)
-    blob      clean     scan (defaults)                26.84   10.82  79.12   0.07252   0.007663   0.0005547              no
-    blob      noise     scan (defaults)                10.77   13.12  95.97   0.07485   0.009887   0.001253               no
-    blob      outliers  scan (defaults)                14.07   14.64  107     0.0699    0.007494   0.0005633              no
-    blob      outliers  scan robust=True               7.872   7.071  51.7    0.0699    0.007494   0.0005633              no
-    blob      outliers  scan robust='trimmed'          25.79   12.76  93.29   0.07696   0.007682   0.0005992              no
-    blob      noise     scan robust=True               6.004   5.723  41.85   0.0728    0.009813   0.001164               no
-    blob      partial   scan one_sided=True            15.74   3.777  27.62   0.1448    0.04529    0.04525      0.03625   no
-    blob      partial   scan one_sided, trimmed        16.37   2.795  20.44   0.1395    0.04139    0.04134      0.03233   no
-    blob      sampled   scan (defaults)                11.43   11.05  80.79   0.06891   0.009691   0.0004273              no
-    blob      surface   point_to_surface (defaults)    32.64   13.31  97.32   0.1138    0.009477   0.005374               no
+    spot      clean     descent adam, 10 of 500 steps  9.588   479.4  1701    0.1813    0.07514    0.07485                no (projected time)
+    spot      clean     scan (defaults)                32.41   14.36  50.96   0.005271  0.002239   0.001324               yes
+    spot      noise     scan (defaults)                15.18   16.04  56.89   0.01939   0.005816   0.002877               yes
+    spot      outliers  scan (defaults)                16.19   17.16  60.89   0.664     0.261      0.261                  no
+    spot      outliers  scan robust=True               8.248   7.659  27.17   0.004491  0.002039   0.001104               yes
+    spot      outliers  scan robust='trimmed'          28.23   14.4   51.08   0.02479   0.007523   0.001718               yes
+    spot      noise     scan robust=True               10.29   10.64  37.74   0.01939   0.005816   0.002877               yes
+    spot      partial   scan one_sided=True            23.59   9.544  33.86   0.2535    0.1455     0.1453       0.007818  no
+    spot      partial   scan one_sided, trimmed        19.64   6.233  22.11   0.2607    0.1481     0.1481       0.01249   no
+    spot      sampled   scan (defaults)                17.6    16.58  58.82   0.03223   0.009676   0.00945                no
+    spot      surface   point_to_surface (defaults)    44.14   22.68  80.48   0.0722    0.008212   0.006618               no
+    creature  clean     descent adam, 10 of 500 steps  9.408   470.4  2100    0.2396    0.09256    0.09247                no (projected time)
+    creature  clean     scan (defaults)                36.69   16.39  73.18   0.006067  0.00314    0.001165               yes
+    creature  noise     scan (defaults)                16.03   17.92  80      0.02001   0.006097   0.004009               yes
+    creature  outliers  scan (defaults)                15.57   15.11  67.47   0.5398    0.2071     0.2071                 no
+    creature  outliers  scan robust=True               7.013   7.463  33.32   0.006498  0.003553   0.0008011              yes
+    creature  outliers  scan robust='trimmed'          31      15.6   69.65   0.0136    0.005911   0.0008866              yes
+    creature  noise     scan robust=True               8.922   8.94   39.91   0.02001   0.006097   0.004009               yes
+    creature  partial   scan one_sided=True            23.7    7.924  35.38   0.319     0.1416     0.1416       0.08682   no
+    creature  partial   scan one_sided, trimmed        22.3    4.438  19.82   0.2541    0.1038     0.1037       0.05869   no
+    creature  sampled   scan (defaults)                14.56   15.02  67.07   0.01699   0.005916   0.003493               no
+    creature  surface   point_to_surface (defaults)    49.19   25     111.6   0.02105   0.007435   0.002763               no
+    blob      clean     descent adam, 10 of 500 steps  8.127   406.4  3800    0.2579    0.02338    0.02266                no (projected time)
+    blob      clean     scan (defaults)                29.45   11.13  104     0.07756   0.0078     0.0005649              no
+    blob      noise     scan (defaults)                12.54   12.95  121.1   0.07093   0.009386   0.001233               no
+    blob      outliers  scan (defaults)                16.24   16.65  155.7   0.07586   0.007714   0.0005738              no
+    blob      outliers  scan robust=True               6.726   6.599  61.7    0.07586   0.007714   0.0005738              no
+    blob      outliers  scan robust='trimmed'          28.9    12.27  114.7   0.07715   0.007691   0.0006131              no
+    blob      noise     scan robust=True               6.496   6.535  61.1    0.07093   0.009386   0.001233               no
+    blob      partial   scan one_sided=True            17.03   5.612  52.48   0.1423    0.04694    0.04694      0.03731   no
+    blob      partial   scan one_sided, trimmed        20.42   4.002  37.42   0.1352    0.0416     0.04157      0.03226   no
+    blob      sampled   scan (defaults)                12.3    12.65  118.3   0.06577   0.009883   0.0004789              no
+    blob      surface   point_to_surface (defaults)    38.77   18.65  174.4   0.1005    0.009534   0.004185               no
 
     model     pairs         kd-tree s  dense jax s  dense / tree
     --------  ------------  ---------  -----------  ------------
-    spot      11714 x 5000  0.01256    0.6444       51.28
-    creature  11462 x 5000  0.01214    0.7265       59.85
-    blob      10242 x 5000  0.01186    0.5949       50.15
+    spot      11714 x 5000  0.01352    0.6781       50.15
+    creature  11462 x 5000  0.01203    0.6307       52.42
+    blob      10242 x 5000  0.01138    0.5691       50.03
 
 The defaults and `robust=True` over five known deformations (seeds 0-4; the table above is
 deformation 2 of Spot and 0 of the creature and the blob), clean clouds, bounds of the clean case:
 
     model     deformation  mean, max disp  method            s      x bind  cage      model err  surface err  chamfer / truth's  goal
     --------  -----------  --------------  ----------------  -----  ------  --------  ---------  -----------  -----------------  ----
-    spot      0            0.080, 0.220    scan (defaults)   13.59  55.39   0.009422  0.003777   0.001885     0.9942             yes
-    spot      0            0.080, 0.220    scan robust=True  6.578  26.8    0.009422  0.003777   0.001885     0.9942             yes
-    spot      1            0.080, 0.233    scan (defaults)   13.85  56.42   0.02227   0.006786   0.004233     1.003              no
-    spot      1            0.080, 0.233    scan robust=True  6.841  27.87   0.02227   0.006786   0.004233     1.003              no
-    spot      2            0.080, 0.277    scan (defaults)   13.54  55.16   0.005304  0.002216   0.00131      0.9944             yes
-    spot      2            0.080, 0.277    scan robust=True  7.119  29.01   0.02419   0.007465   0.001598     1.009              no
-    spot      3            0.080, 0.233    scan (defaults)   14.25  58.08   0.005118  0.002236   0.001307     0.9941             yes
-    spot      3            0.080, 0.233    scan robust=True  6.81   27.75   0.01861   0.007021   0.001633     1.005              no
-    spot      4            0.080, 0.212    scan (defaults)   14.27  58.14   0.009614  0.004098   0.001893     0.9939             yes
-    spot      4            0.080, 0.212    scan robust=True  7.329  29.86   0.009614  0.004098   0.001893     0.9939             yes
-    creature  0            0.080, 0.309    scan (defaults)   13.36  43.75   0.006076  0.003149   0.001153     0.9954             yes
-    creature  0            0.080, 0.309    scan robust=True  7.21   23.6    0.004584  0.002351   0.0005798    0.9957             yes
-    creature  1            0.080, 0.284    scan (defaults)   13.94  45.65   0.00433   0.001349   0.0005167    0.9961             yes
-    creature  1            0.080, 0.284    scan robust=True  7.583  24.82   0.00433   0.001349   0.0005167    0.9961             yes
-    creature  2            0.080, 0.289    scan (defaults)   15.12  49.5    0.08323   0.01517    0.01461      1.033              no
-    creature  2            0.080, 0.289    scan robust=True  7.689  25.17   0.08323   0.01517    0.01461      1.033              no
-    creature  3            0.080, 0.287    scan (defaults)   14.06  46.03   0.007938  0.002567   0.001588     0.9943             yes
-    creature  3            0.080, 0.287    scan robust=True  6.5    21.28   0.006001  0.001129   0.0006005    0.9954             yes
-    creature  4            0.080, 0.307    scan (defaults)   12.07  39.5    0.003459  0.001429   0.0005063    0.9956             yes
-    creature  4            0.080, 0.307    scan robust=True  6.356  20.81   0.003459  0.001429   0.0005063    0.9956             yes
-    blob      0            0.080, 0.303    scan (defaults)   10.84  79.27   0.07252   0.007663   0.0005547    1.113              no
-    blob      0            0.080, 0.303    scan robust=True  5.336  39.02   0.07252   0.007663   0.0005547    1.113              no
-    blob      1            0.080, 0.279    scan (defaults)   11.2   81.89   0.06141   0.01204    0.001        1.205              no
-    blob      1            0.080, 0.279    scan robust=True  5.986  43.77   0.07004   0.01159    0.001024     1.212              no
-    blob      2            0.080, 0.328    scan (defaults)   11.96  87.45   0.06887   0.009428   0.0006441    1.135              no
-    blob      2            0.080, 0.328    scan robust=True  5.92   43.29   0.06887   0.009428   0.0006441    1.135              no
-    blob      3            0.080, 0.292    scan (defaults)   12.9   94.33   0.06784   0.009126   0.0006891    1.155              no
-    blob      3            0.080, 0.292    scan robust=True  6.697  48.98   0.06784   0.009126   0.0006891    1.155              no
-    blob      4            0.080, 0.291    scan (defaults)   13.59  99.34   0.08008   0.009534   0.0006658    1.158              no
-    blob      4            0.080, 0.291    scan robust=True  5.667  41.44   0.08008   0.009534   0.0006658    1.158              no
-    spot scan (defaults): goal met on 4 of 5 deformations; cage median 0.009422, worst 0.02227; model median 0.003777, worst 0.006786
-    spot scan robust=True: goal met on 2 of 5 deformations; cage median 0.01861, worst 0.02419; model median 0.006786, worst 0.007465
-    creature scan (defaults): goal met on 4 of 5 deformations; cage median 0.006076, worst 0.08323; model median 0.002567, worst 0.01517
-    creature scan robust=True: goal met on 4 of 5 deformations; cage median 0.004584, worst 0.08323; model median 0.001429, worst 0.01517
-    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.06887, worst 0.08008; model median 0.009428, worst 0.01204
-    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07004, worst 0.08008; model median 0.009428, worst 0.01159
+    spot      0            0.080, 0.220    scan (defaults)   15.09  53.55   0.009461  0.003787   0.001881     0.9942             yes
+    spot      0            0.080, 0.220    scan robust=True  9.214  32.69   0.009461  0.003787   0.001881     0.9942             yes
+    spot      1            0.080, 0.233    scan (defaults)   20.44  72.52   0.02258   0.007159   0.004404     1.003              no
+    spot      1            0.080, 0.233    scan robust=True  11.97  42.47   0.02258   0.007159   0.004404     1.003              no
+    spot      2            0.080, 0.277    scan (defaults)   17.68  62.71   0.005271  0.002239   0.001324     0.9939             yes
+    spot      2            0.080, 0.277    scan robust=True  8.64   30.66   0.02346   0.007321   0.001613     1.008              no
+    spot      3            0.080, 0.233    scan (defaults)   17.32  61.46   0.004126  0.001834   0.001025     0.9933             yes
+    spot      3            0.080, 0.233    scan robust=True  8.702  30.87   0.004126  0.001834   0.001025     0.9933             yes
+    spot      4            0.080, 0.212    scan (defaults)   17.18  60.95   0.009624  0.004092   0.001894     0.9938             yes
+    spot      4            0.080, 0.212    scan robust=True  8.357  29.65   0.009624  0.004092   0.001894     0.9938             yes
+    creature  0            0.080, 0.309    scan (defaults)   16.13  72.01   0.006067  0.00314    0.001165     0.9949             yes
+    creature  0            0.080, 0.309    scan robust=True  8.29   37.01   0.004388  0.002254   0.0005818    0.9957             yes
+    creature  1            0.080, 0.284    scan (defaults)   13.97  62.37   0.005267  0.003485   0.0008316    0.9949             yes
+    creature  1            0.080, 0.284    scan robust=True  6.763  30.19   0.004018  0.001307   0.0005193    0.9958             yes
+    creature  2            0.080, 0.289    scan (defaults)   13.36  59.66   0.006089  0.003315   0.001169     0.9953             yes
+    creature  2            0.080, 0.289    scan robust=True  7.077  31.6    0.02371   0.007276   0.003008     0.9987             no
+    creature  3            0.080, 0.287    scan (defaults)   13.43  59.95   0.008047  0.002586   0.001586     0.9942             yes
+    creature  3            0.080, 0.287    scan robust=True  7.161  31.97   0.005887  0.001095   0.0005817    0.9953             yes
+    creature  4            0.080, 0.307    scan (defaults)   15.09  67.37   0.003065  0.001425   0.0005393    0.9955             yes
+    creature  4            0.080, 0.307    scan robust=True  6.296  28.11   0.003065  0.001425   0.0005393    0.9955             yes
+    blob      0            0.080, 0.303    scan (defaults)   12.9   120.7   0.07756   0.0078     0.0005649    1.111              no
+    blob      0            0.080, 0.303    scan robust=True  6.401  59.86   0.07756   0.0078     0.0005649    1.111              no
+    blob      1            0.080, 0.279    scan (defaults)   14.05  131.3   0.05953   0.01139    0.0007485    1.201              no
+    blob      1            0.080, 0.279    scan robust=True  6.778  63.38   0.07429   0.01074    0.001159     1.207              no
+    blob      2            0.080, 0.328    scan (defaults)   11.95  111.8   0.06793   0.009654   0.0006716    1.124              no
+    blob      2            0.080, 0.328    scan robust=True  6.394  59.79   0.06793   0.009654   0.0006716    1.124              no
+    blob      3            0.080, 0.292    scan (defaults)   13.85  129.5   0.06462   0.009155   0.0007011    1.152              no
+    blob      3            0.080, 0.292    scan robust=True  6.359  59.46   0.06462   0.009155   0.0007011    1.152              no
+    blob      4            0.080, 0.291    scan (defaults)   12.32  115.2   0.07519   0.009432   0.0005262    1.136              no
+    blob      4            0.080, 0.291    scan robust=True  7.385  69.06   0.0747    0.009389   0.0006647    1.143              no
+    spot scan (defaults): goal met on 4 of 5 deformations; cage median 0.009461, worst 0.02258; model median 0.003787, worst 0.007159
+    spot scan robust=True: goal met on 3 of 5 deformations; cage median 0.009624, worst 0.02346; model median 0.004092, worst 0.007321
+    creature scan (defaults): goal met on 5 of 5 deformations; cage median 0.006067, worst 0.008047; model median 0.00314, worst 0.003485
+    creature scan robust=True: goal met on 4 of 5 deformations; cage median 0.004388, worst 0.02371; model median 0.001425, worst 0.007276
+    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.06793, worst 0.07756; model median 0.009432, worst 0.01139
+    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07429, worst 0.07756; model median 0.009389, worst 0.01074
 """
 
 from __future__ import annotations
