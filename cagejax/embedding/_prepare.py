@@ -10,7 +10,13 @@ import numpy as np
 
 from .._cage import Cage
 from .._registry import Method, MethodProperties, Option, choice, real, register
-from ._boundary import DEFAULT_BOUNDARY_TOL, boundary_conditions, check_boundary_covered, conform_embedding
+from ._boundary import (
+    DEFAULT_BOUNDARY_TOL,
+    _closest_on_cage,
+    boundary_conditions,
+    check_boundary_covered,
+    conform_embedding,
+)
 from ._errors import EmbeddingError
 from ._fem import boundary_faces
 from ._locate import locate
@@ -46,12 +52,11 @@ def prepare_embedding(
     handle_ids = np.zeros(0, dtype=np.int64)
     if handles is not None:
         H = np.asarray(handles, dtype=np.float64).reshape(-1, 3)
-        from ..cages._geometry import surface_distance
-
         # on the cage, whether or not the mesh's boundary triangles follow the cage's edges there
-        on_cage = surface_distance(H, np.asarray(cage.vertices, np.float64), np.asarray(cage.all_triangles))
-        for h in H[on_cage <= rel_tol * cage.diagonal()][:1]:
-            raise EmbeddingError(f"handle {h.tolist()} is on the boundary of the embedding, not inside it")
+        on_cage = np.flatnonzero(_closest_on_cage(H, cage)[0] <= rel_tol * cage.diagonal())
+        if len(on_cage):
+            h = H[on_cage[0]].tolist()
+            raise EmbeddingError(f"handle {h} is on the boundary of the embedding, not inside it")
         ids = []
         boundary = boundary_faces(T)  # splits strictly inside the mesh leave its boundary as it is
         for h in H:

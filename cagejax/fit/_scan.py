@@ -204,8 +204,7 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
     floor = float(data.robust_scale)
     u0 = u
 
-    def match(d, u, plane, robust_scales=True, model_normals=None):
-        model_normals = MovingCloudNormals() if model_normals is None else model_normals
+    def match(d, u, plane, robust_scales=True, model_normals=cloud_normals):
         return _match(d, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, normals,
                       plane, robust_scales, model_normals)
 
@@ -249,7 +248,7 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
 def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_from_params, normals, plane,
            robust_scales, estimate_normals):
     """Nearest neighbours both ways at the current cage, the normals of the point-to-plane terms
-    (the posed model's by `estimate_normals`, a `MovingCloudNormals`), and the robust scale of
+    (the posed model's by `estimate_normals`, e.g. a `MovingCloudNormals`), and the robust scale of
     each direction from its own residuals (infinite, for plain least squares, unless
     `robust_scales`)."""
     dtype = data.rest.dtype
