@@ -84,10 +84,13 @@ class ScanSchedule(eqx.Module):
       the lower final value of the loss asked for (evaluated the same way for both, at fresh
       matches). Early on, the nearest neighbours of a limb that is still far from its place are
       wrong, and in plain least squares they can drag it into a wrong local minimum; the robust
-      run discounts them. Measured on Spot over five deformations (`bench_fitting.py`): plain
-      alone ended with a cage error of 0.20 and 0.29 on two of them, the restart at most 0.035;
-      on the other deformations the plain run has the lower loss and is kept. It doubles the
-      time.
+      run discounts them. The restart draws its coarse-stage subsets from `seed + 2` (the plain
+      run from `seed + 1`), so that a local minimum owed to one draw of the subsets is not met
+      twice. Measured on Spot over five deformations (`bench_fitting.py`): plain alone ended
+      with a cage error of 0.20 and 0.29 on two of them, the restart at most 0.035; restarting
+      on the plain run's own subsets left a third (model 0.0072, Chamfer distance 1.003 times
+      the true model's), other subsets bring it to 0.0047. On the other deformations the plain
+      run has the lower loss and is kept. It doubles the time.
     """
 
     align: str = eqx.field(static=True, default="similarity")
@@ -208,8 +211,8 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
         return _match(d, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, normals,
                       plane, robust_scales, model_normals)
 
-    def run_stages(robust_scales: bool):
-        rng = np.random.default_rng(schedule.seed + 1)
+    def run_stages(robust_scales: bool, subset_seed: int = 1):
+        rng = np.random.default_rng(schedule.seed + subset_seed)
         u = u0
         histories, term_histories = [], []
         for stage_rigidity, n_samples, plane in zip(schedule.rigidity, schedule.samples, schedule.plane,
@@ -238,7 +241,7 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
     final_base = eqx.tree_at(lambda d: d.weights, data, dict(data.weights, rigidity=base_rigidity))
     best = run_stages(robust != "none")
     if schedule.robust_restart and robust == "none":
-        other = run_stages(True)
+        other = run_stages(True, 2)
         if float(other[4]) < float(best[4]):
             best = other
     u, data, history, terms, final, final_terms = best
