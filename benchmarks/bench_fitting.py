@@ -21,15 +21,17 @@ goal's measure), `surface` that between the two posed meshes as surfaces (each o
 the other's triangles): where `model` is well above `surface`, the fitted model has the right
 shape but slid along it.
 Times are wall seconds of a second call (compiled), `x bind` the ratio to the warm MVC bind of
-the same model measured in this run (`cold s`: the first call, with compilation). The dense
+the same model timed just before the fit (`bind s`, the best of two; the VM's speed drifts within
+a run) (`cold s`: the first call, with compilation). The dense
 Adam reference (`fit_cage(binding, cloud, loss="chamfer", solver="descent", optimizer="adam",
 steps=500, smoothness=1e-3)`) runs a few of its 500 steps; its `s` is projected to 500 steps and
 its errors are those after the steps run. The goal:
 model 5e-3, cage 2e-2 within 100x the bind time, twice that with noise or outliers.
 
-A second table fits the clean clouds of several known deformations of each model (`--deformations`,
-seeds 0, 1, ...) with the defaults and with `robust=True`: one deformation says little, because
-whether a limb ends in the right place depends on the deformation. Its `chamfer / truth's` is
+A second table fits the clouds of several known deformations of each model (`--deformations`,
+seeds 0, 1, ...): clean with the defaults and with `robust=True`, noisy with the defaults, with
+outliers and `robust=True`. One deformation says little, because whether a limb ends in the
+right place depends on the deformation. Its `chamfer / truth's` is
 the Chamfer distance of the fitted model to the cloud over that of the true deformed model:
 below 1, the fit is a better minimizer of the objective than the truth, and what error remains
 is the objective's (a cloud of 5,000 of the model's vertices), not the solver's.
@@ -307,8 +309,13 @@ def main() -> None:
         if name not in args.models.split(","):
             continue
         diag = cage.diagonal()
-        cj.bind(v[:10].astype(dtype), cage)  # compile MVC
-        bind_s = best_time(lambda v=v, cage=cage: cj.bind(v.astype(dtype), cage).weights, repeat=2, warmup=0)
+
+        def bind_seconds(v=v, cage=cage):
+            # this VM's speed drifts within a run: each fit is compared with binds timed just before it
+            return best_time(lambda: cj.bind(v.astype(dtype), cage).weights, repeat=2, warmup=0)
+
+        bind_seconds()  # compile MVC at this size
+        bind_s = bind_seconds()
         binding = cj.bind(v.astype(dtype), cage)
         truth = deformed_cage(np.asarray(cage.vertices), seed)
         posed = np.asarray(binding.deform(truth.astype(dtype)), dtype=np.float64)
@@ -348,6 +355,7 @@ def main() -> None:
             if args.smoke and "solver" not in kw:
                 kw["solver"] = smoke_schedule
             target = targets[cond].astype(dtype)
+            bind_s = bind_seconds()
             start = time.perf_counter()
             res = fit.fit_cage(binding, target, **kw)
             cold = time.perf_counter() - start
@@ -367,7 +375,7 @@ def main() -> None:
             else:
                 ok = model_err <= 5e-3 * bound and cage_err <= 2e-2 * bound and warm <= 100 * bind_s
             row = {"model": name, "target": cond, "method": label, "cold s": cold, "s": warm,
-                   "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
+                   "bind s": bind_s, "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
                    "surface err": surface_err, "seen err": seen_err if cond == "partial" else "", "goal": "yes" if ok else "no"}
             if kw.get("solver") == "descent":
                 row["s"] = warm * 500 / kw["steps"]  # the 500-step fit, projected from the steps run
@@ -382,11 +390,16 @@ def main() -> None:
             truth_k = deformed_cage(np.asarray(cage.vertices), deform_seed)
             posed_k = np.asarray(binding.deform(truth_k.astype(dtype)), dtype=np.float64)
             disp_k = np.linalg.norm(truth_k - np.asarray(cage.vertices), axis=1) / diag
-            cloud_k = clouds(posed_k, diag, n_cloud, np.random.default_rng(0))["clean"].astype(dtype)
-            for label, kw in (("scan (defaults)", {}), ("scan robust=True", dict(robust=True))):
+            clouds_k = clouds(posed_k, diag, n_cloud, np.random.default_rng(0))
+            runs_k = [("clean", "scan (defaults)", {}), ("clean", "scan robust=True", dict(robust=True)),
+                      ("noise", "scan (defaults)", {}), ("outliers", "scan robust=True", dict(robust=True))]
+            for cond, label, kw in runs_k[:2] if args.smoke else runs_k:
+                cloud_k = clouds_k[cond].astype(dtype)
+                bound = 1.0 if cond == "clean" else 2.0
                 kw = dict(loss="chamfer") | kw
                 if args.smoke:
                     kw["solver"] = smoke_schedule
+                bind_s = bind_seconds()
                 start = time.perf_counter()
                 res = fit.fit_cage(binding, cloud_k, **kw)
                 warm = time.perf_counter() - start
@@ -394,11 +407,11 @@ def main() -> None:
                 model_err = hausdorff(res.points, posed_k) / diag
                 surface_err = surface_hausdorff(res.points, posed_k, _faces) / diag
                 loss_ratio = chamfer(res.points, cloud_k) / chamfer(posed_k, cloud_k)
-                ok = model_err <= 5e-3 and cage_err <= 2e-2 and warm <= 100 * bind_s
+                ok = model_err <= 5e-3 * bound and cage_err <= 2e-2 * bound and warm <= 100 * bind_s
                 deformation_rows.append({
-                    "model": name, "deformation": deform_seed,
+                    "model": name, "deformation": deform_seed, "target": cond,
                     "mean, max disp": f"{disp_k.mean():.3f}, {disp_k.max():.3f}", "method": label, "s": warm,
-                    "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
+                    "bind s": bind_s, "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
                     "surface err": surface_err, "chamfer / truth's": loss_ratio, "goal": "yes" if ok else "no"})
                 print_table(deformation_rows[-1:])
     print()
@@ -409,11 +422,11 @@ def main() -> None:
         print()
         print_table(deformation_rows)
         for name in dict.fromkeys(r["model"] for r in deformation_rows):
-            for label in dict.fromkeys(r["method"] for r in deformation_rows):
-                sel = [r for r in deformation_rows if r["model"] == name and r["method"] == label]
+            for cond, label in dict.fromkeys((r["target"], r["method"]) for r in deformation_rows):
+                sel = [r for r in deformation_rows if r["model"] == name and (r["target"], r["method"]) == (cond, label)]
                 cage_errs, model_errs = [r["cage"] for r in sel], [r["model err"] for r in sel]
                 met = sum(r["goal"] == "yes" for r in sel)
-                print(f"{name} {label}: goal met on {met} of {len(sel)} deformations; cage median "
+                print(f"{name} {cond} {label}: goal met on {met} of {len(sel)} deformations; cage median "
                       f"{np.median(cage_errs):.4g}, worst {max(cage_errs):.4g}; model median "
                       f"{np.median(model_errs):.4g}, worst {max(model_errs):.4g}")
 

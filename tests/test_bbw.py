@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 from _tetmeshes import cage, prepared, tet_mesh
 from conftest import random_inside_l
-from jax.test_util import check_grads
 
 import cagejax as cj
 from cagejax import embedding as emb
@@ -163,20 +162,36 @@ def test_point_handles(where):
 
 
 def test_gradient_wrt_boundary_values_matches_finite_differences():
+    """The box-constrained solution is piecewise linear in the boundary values (linear while the
+    active set stays), so the VJP is checked by central differences along directions whose steps
+    stay on the active set of `g0`: there the differences are exact up to round-off. Directions
+    whose steps change the active set (some weight within a step of a bound) are skipped."""
     V, T, bi, bv = prepared("cube")
     problem = bbw_problem(V, T, bi)
     rng = np.random.default_rng(5)
     probe = jnp.asarray(rng.standard_normal((len(V), 2)))
     from cagejax._qp import box_qp_solve
 
-    # two columns, perturbed so the active set is not degenerate
     g0 = jnp.asarray(bv[:, :2])
 
     def f(g):
         return jnp.sum(probe * box_qp_solve(problem, g) ** 2)
 
-    check_grads(f, (g0,), order=1, modes=("rev",), atol=1e-5, rtol=1e-5, eps=1e-7)
-    assert np.all(np.isfinite(jax.jit(jax.grad(f))(g0)))
+    grad = np.asarray(jax.grad(f)(g0))
+    assert np.all(np.isfinite(grad)) and np.all(np.isfinite(jax.jit(jax.grad(f))(g0)))
+    _, inactive0 = problem.solve(np.asarray(g0))
+    eps, checked = 1e-7, 0
+    for _ in range(20):
+        d = rng.standard_normal(g0.shape)
+        steps = [np.asarray(g0) + s * eps * d for s in (1.0, -1.0)]
+        if not all(np.array_equal(problem.solve(g)[1], inactive0) for g in steps):
+            continue
+        fd = (float(f(steps[0])) - float(f(steps[1]))) / (2 * eps)
+        np.testing.assert_allclose(np.vdot(grad, d), fd, rtol=1e-6, atol=1e-8)
+        checked += 1
+        if checked == 4:
+            break
+    assert checked == 4, f"only {checked} of 20 directions kept the active set for a step of {eps}"
     # the adjoint solve through cached sparse-LU columns and through per-column factorizations agree
     W, inactive = problem.solve(np.asarray(g0))
     r = rng.standard_normal(W.shape)
