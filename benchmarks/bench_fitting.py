@@ -39,93 +39,131 @@ is the objective's (a cloud of 5,000 of the model's vertices), not the solver's.
 The nearest-neighbour table times one matching both ways (posed model to cloud and back) with
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
-Measured on the otherwise idle 2-core machine (MVC bind warm: Spot 0.28 s, creature 0.22 s, blob
-0.11 s; this VM's speed varies from run to run: 0.25-0.87 s for the same Spot bind in different
-runs, with the scan fits taking 10-28 s):
+Measured on the otherwise idle 2-core machine. This VM's speed drifts, also within a run: the
+same warm Spot bind took 0.26-0.62 s between fits of this run (0.25-0.87 s on other days), the
+creature's 0.15-0.49 s, the blob's 0.11-0.26 s; each `x bind` is against the bind timed just
+before that fit:
 
-    model     target    method                         cold s  s      x bind  cage      model err  surface err  seen err  goal
-    --------  --------  -----------------------------  ------  -----  ------  --------  ---------  -----------  --------  -------------------
-    spot      clean     descent adam, 10 of 500 steps  9.588   479.4  1701    0.1813    0.07514    0.07485                no (projected time)
-    spot      clean     scan (defaults)                32.41   14.36  50.96   0.005271  0.002239   0.001324               yes
-    spot      noise     scan (defaults)                15.18   16.04  56.89   0.01939   0.005816   0.002877               yes
-    spot      outliers  scan (defaults)                16.19   17.16  60.89   0.664     0.261      0.261                  no
-    spot      outliers  scan robust=True               8.248   7.659  27.17   0.004491  0.002039   0.001104               yes
-    spot      outliers  scan robust='trimmed'          28.23   14.4   51.08   0.02479   0.007523   0.001718               yes
-    spot      noise     scan robust=True               10.29   10.64  37.74   0.01939   0.005816   0.002877               yes
-    spot      partial   scan one_sided=True            23.59   9.544  33.86   0.2535    0.1455     0.1453       0.007818  no
-    spot      partial   scan one_sided, trimmed        19.64   6.233  22.11   0.2607    0.1481     0.1481       0.01249   no
-    spot      sampled   scan (defaults)                17.6    16.58  58.82   0.03223   0.009676   0.00945                no
-    spot      surface   point_to_surface (defaults)    44.14   22.68  80.48   0.0722    0.008212   0.006618               no
-    creature  clean     descent adam, 10 of 500 steps  9.408   470.4  2100    0.2396    0.09256    0.09247                no (projected time)
-    creature  clean     scan (defaults)                36.69   16.39  73.18   0.006067  0.00314    0.001165               yes
-    creature  noise     scan (defaults)                16.03   17.92  80      0.02001   0.006097   0.004009               yes
-    creature  outliers  scan (defaults)                15.57   15.11  67.47   0.5398    0.2071     0.2071                 no
-    creature  outliers  scan robust=True               7.013   7.463  33.32   0.006498  0.003553   0.0008011              yes
-    creature  outliers  scan robust='trimmed'          31      15.6   69.65   0.0136    0.005911   0.0008866              yes
-    creature  noise     scan robust=True               8.922   8.94   39.91   0.02001   0.006097   0.004009               yes
-    creature  partial   scan one_sided=True            23.7    7.924  35.38   0.319     0.1416     0.1416       0.08682   no
-    creature  partial   scan one_sided, trimmed        22.3    4.438  19.82   0.2541    0.1038     0.1037       0.05869   no
-    creature  sampled   scan (defaults)                14.56   15.02  67.07   0.01699   0.005916   0.003493               no
-    creature  surface   point_to_surface (defaults)    49.19   25     111.6   0.02105   0.007435   0.002763               no
-    blob      clean     descent adam, 10 of 500 steps  8.127   406.4  3800    0.2579    0.02338    0.02266                no (projected time)
-    blob      clean     scan (defaults)                29.45   11.13  104     0.07756   0.0078     0.0005649              no
-    blob      noise     scan (defaults)                12.54   12.95  121.1   0.07093   0.009386   0.001233               no
-    blob      outliers  scan (defaults)                16.24   16.65  155.7   0.07586   0.007714   0.0005738              no
-    blob      outliers  scan robust=True               6.726   6.599  61.7    0.07586   0.007714   0.0005738              no
-    blob      outliers  scan robust='trimmed'          28.9    12.27  114.7   0.07715   0.007691   0.0006131              no
-    blob      noise     scan robust=True               6.496   6.535  61.1    0.07093   0.009386   0.001233               no
-    blob      partial   scan one_sided=True            17.03   5.612  52.48   0.1423    0.04694    0.04694      0.03731   no
-    blob      partial   scan one_sided, trimmed        20.42   4.002  37.42   0.1352    0.0416     0.04157      0.03226   no
-    blob      sampled   scan (defaults)                12.3    12.65  118.3   0.06577   0.009883   0.0004789              no
-    blob      surface   point_to_surface (defaults)    38.77   18.65  174.4   0.1005    0.009534   0.004185               no
+    model     target    method                         cold s  s      bind s  x bind  cage      model err  surface err  seen err  goal
+    --------  --------  -----------------------------  ------  -----  ------  ------  --------  ---------  -----------  --------  -------------------
+    spot      clean     descent adam, 10 of 500 steps  12.69   634.5  0.4051  1566    0.1813    0.07514    0.07485                no (projected time)
+    spot      clean     scan (defaults)                45.95   21.67  0.4808  45.08   0.005271  0.002239   0.001324               yes
+    spot      noise     scan (defaults)                23.52   19.4   0.309   62.79   0.01959   0.005781   0.002875               yes
+    spot      outliers  scan (defaults)                15.74   24.9   0.2585  96.32   0.664     0.261      0.261                  no
+    spot      outliers  scan robust=True               13.11   11.22  0.3004  37.35   0.004491  0.002039   0.001104               yes
+    spot      outliers  scan robust='trimmed'          39.07   19.37  0.3608  53.69   0.02479   0.007523   0.001718               yes
+    spot      noise     scan robust=True               11.15   10.21  0.5374  18.99   0.01939   0.005816   0.002877               yes
+    spot      partial   scan one_sided=True            26.58   10.46  0.4454  23.48   0.2519    0.1447     0.1445       0.007792  no
+    spot      partial   scan one_sided, trimmed        26.92   9.638  0.3288  29.31   0.2607    0.1481     0.1481       0.01249   no
+    spot      sampled   scan (defaults)                25.12   22.2   0.296   74.98   0.03081   0.00901    0.008985               no
+    spot      surface   point_to_surface (defaults)    62.14   32.17  0.3807  84.51   0.0722    0.008212   0.006618               no
+    creature  clean     descent adam, 10 of 500 steps  12.62   631    0.2278  2770    0.2396    0.09256    0.09247                no (projected time)
+    creature  clean     scan (defaults)                45.57   18.23  0.2159  84.46   0.006067  0.00314    0.001165               yes
+    creature  noise     scan (defaults)                20.62   17.87  0.2272  78.65   0.01598   0.005192   0.004066               yes
+    creature  outliers  scan (defaults)                17.36   21.72  0.1917  113.3   0.5398    0.2071     0.2071                 no
+    creature  outliers  scan robust=True               12.45   12.28  0.3732  32.9    0.006498  0.003553   0.0008011              yes
+    creature  outliers  scan robust='trimmed'          43.31   16.84  0.1979  85.11   0.0136    0.005911   0.0008866              yes
+    creature  noise     scan robust=True               8.562   7.417  0.2171  34.17   0.02001   0.006097   0.004009               yes
+    creature  partial   scan one_sided=True            24.55   9.378  0.2199  42.65   0.319     0.1416     0.1416       0.08682   no
+    creature  partial   scan one_sided, trimmed        27.51   6.64   0.215   30.88   0.2541    0.1038     0.1037       0.05869   no
+    creature  sampled   scan (defaults)                17.16   22.63  0.1928  117.4   0.0181    0.005789   0.003439               no
+    creature  surface   point_to_surface (defaults)    66.15   26.19  0.4897  53.48   0.02075   0.00736    0.002416               no
+    blob      clean     descent adam, 10 of 500 steps  9.972   498.6  0.1168  4269    0.2579    0.02338    0.02266                no (projected time)
+    blob      clean     scan (defaults)                30.09   11.64  0.1545  75.33   0.07491   0.007626   0.0005906              no
+    blob      noise     scan (defaults)                15.8    15.51  0.1054  147.1   0.08734   0.00813    0.0008782              no
+    blob      outliers  scan (defaults)                14.06   14.17  0.156   90.88   0.07361   0.007522   0.0004646              no
+    blob      outliers  scan robust=True               8.796   9.61   0.2473  38.86   0.07586   0.007714   0.0005738              no
+    blob      outliers  scan robust='trimmed'          35.37   13.13  0.1422  92.37   0.07715   0.007691   0.0006131              no
+    blob      noise     scan robust=True               7.439   8.205  0.1119  73.3    0.07093   0.009386   0.001233               no
+    blob      partial   scan one_sided=True            22.65   6.076  0.1561  38.91   0.1295    0.04596    0.04594      0.03735   no
+    blob      partial   scan one_sided, trimmed        26.27   4.575  0.1536  29.78   0.1352    0.0416     0.04157      0.03226   no
+    blob      sampled   scan (defaults)                14.86   15.31  0.1187  128.9   0.06229   0.009651   0.0005128              no
+    blob      surface   point_to_surface (defaults)    46.23   21.36  0.1067  200.1   0.1005    0.009534   0.004185               no
 
     model     pairs         kd-tree s  dense jax s  dense / tree
     --------  ------------  ---------  -----------  ------------
-    spot      11714 x 5000  0.01352    0.6781       50.15
-    creature  11462 x 5000  0.01203    0.6307       52.42
-    blob      10242 x 5000  0.01138    0.5691       50.03
+    spot      11714 x 5000  0.01425    0.8019       56.26
+    creature  11462 x 5000  0.01355    0.739        54.56
+    blob      10242 x 5000  0.01163    0.6068       52.19
 
-The defaults and `robust=True` over five known deformations (seeds 0-4; the table above is
-deformation 2 of Spot and 0 of the creature and the blob), clean clouds, bounds of the clean case:
+Five known deformations (seeds 0-4; the table above is deformation 2 of Spot and 0 of the
+creature and the blob): clean clouds with the defaults and with `robust=True`, noisy clouds with
+the defaults and clouds with outliers with `robust=True` (bounds doubled for these two):
 
-    model     deformation  mean, max disp  method            s      x bind  cage      model err  surface err  chamfer / truth's  goal
-    --------  -----------  --------------  ----------------  -----  ------  --------  ---------  -----------  -----------------  ----
-    spot      0            0.080, 0.220    scan (defaults)   15.09  53.55   0.009461  0.003787   0.001881     0.9942             yes
-    spot      0            0.080, 0.220    scan robust=True  9.214  32.69   0.009461  0.003787   0.001881     0.9942             yes
-    spot      1            0.080, 0.233    scan (defaults)   20.44  72.52   0.02258   0.007159   0.004404     1.003              no
-    spot      1            0.080, 0.233    scan robust=True  11.97  42.47   0.02258   0.007159   0.004404     1.003              no
-    spot      2            0.080, 0.277    scan (defaults)   17.68  62.71   0.005271  0.002239   0.001324     0.9939             yes
-    spot      2            0.080, 0.277    scan robust=True  8.64   30.66   0.02346   0.007321   0.001613     1.008              no
-    spot      3            0.080, 0.233    scan (defaults)   17.32  61.46   0.004126  0.001834   0.001025     0.9933             yes
-    spot      3            0.080, 0.233    scan robust=True  8.702  30.87   0.004126  0.001834   0.001025     0.9933             yes
-    spot      4            0.080, 0.212    scan (defaults)   17.18  60.95   0.009624  0.004092   0.001894     0.9938             yes
-    spot      4            0.080, 0.212    scan robust=True  8.357  29.65   0.009624  0.004092   0.001894     0.9938             yes
-    creature  0            0.080, 0.309    scan (defaults)   16.13  72.01   0.006067  0.00314    0.001165     0.9949             yes
-    creature  0            0.080, 0.309    scan robust=True  8.29   37.01   0.004388  0.002254   0.0005818    0.9957             yes
-    creature  1            0.080, 0.284    scan (defaults)   13.97  62.37   0.005267  0.003485   0.0008316    0.9949             yes
-    creature  1            0.080, 0.284    scan robust=True  6.763  30.19   0.004018  0.001307   0.0005193    0.9958             yes
-    creature  2            0.080, 0.289    scan (defaults)   13.36  59.66   0.006089  0.003315   0.001169     0.9953             yes
-    creature  2            0.080, 0.289    scan robust=True  7.077  31.6    0.02371   0.007276   0.003008     0.9987             no
-    creature  3            0.080, 0.287    scan (defaults)   13.43  59.95   0.008047  0.002586   0.001586     0.9942             yes
-    creature  3            0.080, 0.287    scan robust=True  7.161  31.97   0.005887  0.001095   0.0005817    0.9953             yes
-    creature  4            0.080, 0.307    scan (defaults)   15.09  67.37   0.003065  0.001425   0.0005393    0.9955             yes
-    creature  4            0.080, 0.307    scan robust=True  6.296  28.11   0.003065  0.001425   0.0005393    0.9955             yes
-    blob      0            0.080, 0.303    scan (defaults)   12.9   120.7   0.07756   0.0078     0.0005649    1.111              no
-    blob      0            0.080, 0.303    scan robust=True  6.401  59.86   0.07756   0.0078     0.0005649    1.111              no
-    blob      1            0.080, 0.279    scan (defaults)   14.05  131.3   0.05953   0.01139    0.0007485    1.201              no
-    blob      1            0.080, 0.279    scan robust=True  6.778  63.38   0.07429   0.01074    0.001159     1.207              no
-    blob      2            0.080, 0.328    scan (defaults)   11.95  111.8   0.06793   0.009654   0.0006716    1.124              no
-    blob      2            0.080, 0.328    scan robust=True  6.394  59.79   0.06793   0.009654   0.0006716    1.124              no
-    blob      3            0.080, 0.292    scan (defaults)   13.85  129.5   0.06462   0.009155   0.0007011    1.152              no
-    blob      3            0.080, 0.292    scan robust=True  6.359  59.46   0.06462   0.009155   0.0007011    1.152              no
-    blob      4            0.080, 0.291    scan (defaults)   12.32  115.2   0.07519   0.009432   0.0005262    1.136              no
-    blob      4            0.080, 0.291    scan robust=True  7.385  69.06   0.0747    0.009389   0.0006647    1.143              no
-    spot scan (defaults): goal met on 4 of 5 deformations; cage median 0.009461, worst 0.02258; model median 0.003787, worst 0.007159
-    spot scan robust=True: goal met on 3 of 5 deformations; cage median 0.009624, worst 0.02346; model median 0.004092, worst 0.007321
-    creature scan (defaults): goal met on 5 of 5 deformations; cage median 0.006067, worst 0.008047; model median 0.00314, worst 0.003485
-    creature scan robust=True: goal met on 4 of 5 deformations; cage median 0.004388, worst 0.02371; model median 0.001425, worst 0.007276
-    blob scan (defaults): goal met on 0 of 5 deformations; cage median 0.06793, worst 0.07756; model median 0.009432, worst 0.01139
-    blob scan robust=True: goal met on 0 of 5 deformations; cage median 0.07429, worst 0.07756; model median 0.009389, worst 0.01074
+    model     deformation  target    mean, max disp  method            s      bind s  x bind  cage      model err  surface err  chamfer / truth's  goal
+    --------  -----------  --------  --------------  ----------------  -----  ------  ------  --------  ---------  -----------  -----------------  ----
+    spot      0            clean     0.080, 0.220    scan (defaults)   21.23  0.3195  66.45   0.009556  0.0038     0.001891     0.9939             yes
+    spot      0            clean     0.080, 0.220    scan robust=True  10.56  0.3628  29.1    0.009461  0.003787   0.001881     0.9942             yes
+    spot      0            noise     0.080, 0.220    scan (defaults)   19.88  0.2838  70.07   0.02416   0.007952   0.003554     1.01               yes
+    spot      0            outliers  0.080, 0.220    scan robust=True  10.6   0.327   32.42   0.01439   0.005602   0.002983     0.9987             yes
+    spot      1            clean     0.080, 0.233    scan (defaults)   26.65  0.4595  58      0.01272   0.004663   0.003397     0.9964             yes
+    spot      1            clean     0.080, 0.233    scan robust=True  14.33  0.4666  30.71   0.02258   0.007159   0.004404     1.003              no
+    spot      1            noise     0.080, 0.233    scan (defaults)   27.69  0.409   67.71   0.04253   0.008094   0.007158     1.005              no
+    spot      1            outliers  0.080, 0.233    scan robust=True  9.796  0.4093  23.93   0.02242   0.007147   0.004821     0.9991             yes
+    spot      2            clean     0.080, 0.277    scan (defaults)   19.27  0.2957  65.16   0.005271  0.002239   0.001324     0.9939             yes
+    spot      2            clean     0.080, 0.277    scan robust=True  12.99  0.4504  28.84   0.02346   0.007321   0.001613     1.008              no
+    spot      2            noise     0.080, 0.277    scan (defaults)   25.25  0.4465  56.56   0.01959   0.005781   0.002875     1.004              yes
+    spot      2            outliers  0.080, 0.277    scan robust=True  13.31  0.4328  30.76   0.004491  0.002039   0.001104     0.9985             yes
+    spot      3            clean     0.080, 0.233    scan (defaults)   27.5   0.5204  52.85   0.004138  0.001774   0.001012     0.9933             yes
+    spot      3            clean     0.080, 0.233    scan robust=True  15.56  0.6249  24.91   0.004126  0.001834   0.001025     0.9933             yes
+    spot      3            noise     0.080, 0.233    scan (defaults)   29.24  0.4444  65.8    0.02331   0.007108   0.003108     1.013              yes
+    spot      3            outliers  0.080, 0.233    scan robust=True  12.91  0.5434  23.75   0.0204    0.007122   0.001403     0.9995             yes
+    spot      4            clean     0.080, 0.212    scan (defaults)   20.52  0.3566  57.55   0.009656  0.00412    0.001887     0.9937             yes
+    spot      4            clean     0.080, 0.212    scan robust=True  11.28  0.3868  29.17   0.009624  0.004092   0.001894     0.9938             yes
+    spot      4            noise     0.080, 0.212    scan (defaults)   28     0.3425  81.75   0.0283    0.008401   0.00377      1.01               yes
+    spot      4            outliers  0.080, 0.212    scan robust=True  12.94  0.5422  23.87   0.0169    0.006593   0.003232     0.9987             yes
+    creature  0            clean     0.080, 0.309    scan (defaults)   21.8   0.2395  91.02   0.006067  0.00314    0.001165     0.9949             yes
+    creature  0            clean     0.080, 0.309    scan robust=True  10.31  0.3872  26.63   0.004388  0.002254   0.0005818    0.9957             yes
+    creature  0            noise     0.080, 0.309    scan (defaults)   19.61  0.3235  60.6    0.01598   0.005192   0.004066     1.001              yes
+    creature  0            outliers  0.080, 0.309    scan robust=True  7.342  0.1613  45.51   0.006498  0.003553   0.0008011    0.9992             yes
+    creature  1            clean     0.080, 0.284    scan (defaults)   14.41  0.1573  91.59   0.005267  0.003485   0.0008316    0.9949             yes
+    creature  1            clean     0.080, 0.284    scan robust=True  7.983  0.1715  46.56   0.004018  0.001307   0.0005193    0.9958             yes
+    creature  1            noise     0.080, 0.284    scan (defaults)   15.25  0.1607  94.88   0.02997   0.007823   0.003325     1.017              yes
+    creature  1            outliers  0.080, 0.284    scan robust=True  7.171  0.1508  47.54   0.005474  0.002117   0.0006503    0.9985             yes
+    creature  2            clean     0.080, 0.289    scan (defaults)   15.4   0.2343  65.7    0.006089  0.003315   0.001169     0.9953             yes
+    creature  2            clean     0.080, 0.289    scan robust=True  7.823  0.1552  50.41   0.02371   0.007276   0.003008     0.9987             no
+    creature  2            noise     0.080, 0.289    scan (defaults)   14.97  0.3329  44.99   0.02202   0.006673   0.005209     1.01               yes
+    creature  2            outliers  0.080, 0.289    scan robust=True  7.28   0.1557  46.75   0.02109   0.006647   0.00244      0.9994             yes
+    creature  3            clean     0.080, 0.287    scan (defaults)   16.48  0.2101  78.46   0.008047  0.002586   0.001586     0.9942             yes
+    creature  3            clean     0.080, 0.287    scan robust=True  7.771  0.1994  38.97   0.005887  0.001095   0.0005817    0.9953             yes
+    creature  3            noise     0.080, 0.287    scan (defaults)   16.9   0.1999  84.56   0.0296    0.006618   0.005612     1.009              yes
+    creature  3            outliers  0.080, 0.287    scan robust=True  10.1   0.1896  53.27   0.006575  0.001265   0.0006875    0.9991             yes
+    creature  4            clean     0.080, 0.307    scan (defaults)   14.32  0.191   74.97   0.002693  0.001403   0.0005504    0.9955             yes
+    creature  4            clean     0.080, 0.307    scan robust=True  7.5    0.1481  50.66   0.003065  0.001425   0.0005393    0.9955             yes
+    creature  4            noise     0.080, 0.307    scan (defaults)   15.36  0.1486  103.4   0.01719   0.007023   0.003824     1.005              no
+    creature  4            outliers  0.080, 0.307    scan robust=True  8.132  0.1517  53.61   0.004353  0.001941   0.0006213    0.9989             yes
+    blob      0            clean     0.080, 0.303    scan (defaults)   14.49  0.1093  132.6   0.07491   0.007626   0.0005906    1.106              no
+    blob      0            clean     0.080, 0.303    scan robust=True  7.256  0.1438  50.47   0.07756   0.0078     0.0005649    1.111              no
+    blob      0            noise     0.080, 0.303    scan (defaults)   13.57  0.2173  62.45   0.08734   0.00813    0.0008782    1.055              no
+    blob      0            outliers  0.080, 0.303    scan robust=True  9.032  0.2102  42.97   0.07586   0.007714   0.0005738    1.016              no
+    blob      1            clean     0.080, 0.279    scan (defaults)   13.85  0.2284  60.61   0.0681    0.01079    0.0008849    1.189              no
+    blob      1            clean     0.080, 0.279    scan robust=True  6.396  0.1123  56.96   0.07429   0.01074    0.001159     1.207              no
+    blob      1            noise     0.080, 0.279    scan (defaults)   13.39  0.1163  115.1   0.0707    0.01097    0.001297     1.072              no
+    blob      1            outliers  0.080, 0.279    scan robust=True  8.223  0.175   46.98   0.06473   0.01117    0.001159     1.027              no
+    blob      2            clean     0.080, 0.328    scan (defaults)   18.06  0.1595  113.2   0.06783   0.009139   0.0006368    1.124              no
+    blob      2            clean     0.080, 0.328    scan robust=True  7.831  0.2643  29.63   0.06793   0.009654   0.0006716    1.124              no
+    blob      2            noise     0.080, 0.328    scan (defaults)   13.39  0.2161  61.95   0.0781    0.008983   0.001202     1.062              no
+    blob      2            outliers  0.080, 0.328    scan robust=True  6.737  0.1087  61.99   0.06779   0.009398   0.0006856    1.019              no
+    blob      3            clean     0.080, 0.292    scan (defaults)   13.13  0.1514  86.75   0.06464   0.00914    0.000688     1.153              no
+    blob      3            clean     0.080, 0.292    scan robust=True  6.786  0.2181  31.11   0.06462   0.009155   0.0007011    1.152              no
+    blob      3            noise     0.080, 0.292    scan (defaults)   14.71  0.1332  110.5   0.07156   0.00881    0.001244     1.055              no
+    blob      3            outliers  0.080, 0.292    scan robust=True  7.496  0.1198  62.56   0.06751   0.009056   0.0007711    1.023              no
+    blob      4            clean     0.080, 0.291    scan (defaults)   14.65  0.1073  136.5   0.07519   0.009432   0.0005262    1.136              no
+    blob      4            clean     0.080, 0.291    scan robust=True  6.779  0.217   31.24   0.0747    0.009389   0.0006647    1.143              no
+    blob      4            noise     0.080, 0.291    scan (defaults)   16.3   0.1218  133.9   0.08667   0.009826   0.001035     1.075              no
+    blob      4            outliers  0.080, 0.291    scan robust=True  8.297  0.167   49.68   0.07469   0.009407   0.0006912    1.018              no
+    spot clean scan (defaults): goal met on 5 of 5 deformations; cage median 0.009556, worst 0.01272; model median 0.0038, worst 0.004663
+    spot clean scan robust=True: goal met on 3 of 5 deformations; cage median 0.009624, worst 0.02346; model median 0.004092, worst 0.007321
+    spot noise scan (defaults): goal met on 4 of 5 deformations; cage median 0.02416, worst 0.04253; model median 0.007952, worst 0.008401
+    spot outliers scan robust=True: goal met on 5 of 5 deformations; cage median 0.0169, worst 0.02242; model median 0.006593, worst 0.007147
+    creature clean scan (defaults): goal met on 5 of 5 deformations; cage median 0.006067, worst 0.008047; model median 0.00314, worst 0.003485
+    creature clean scan robust=True: goal met on 4 of 5 deformations; cage median 0.004388, worst 0.02371; model median 0.001425, worst 0.007276
+    creature noise scan (defaults): goal met on 4 of 5 deformations; cage median 0.02202, worst 0.02997; model median 0.006673, worst 0.007823
+    creature outliers scan robust=True: goal met on 5 of 5 deformations; cage median 0.006498, worst 0.02109; model median 0.002117, worst 0.006647
+    blob clean scan (defaults): goal met on 0 of 5 deformations; cage median 0.0681, worst 0.07519; model median 0.00914, worst 0.01079
+    blob clean scan robust=True: goal met on 0 of 5 deformations; cage median 0.07429, worst 0.07756; model median 0.009389, worst 0.01074
+    blob noise scan (defaults): goal met on 0 of 5 deformations; cage median 0.0781, worst 0.08734; model median 0.008983, worst 0.01097
+    blob outliers scan robust=True: goal met on 0 of 5 deformations; cage median 0.06779, worst 0.07586; model median 0.009398, worst 0.01117
 """
 
 from __future__ import annotations
