@@ -243,6 +243,18 @@ def surface_hausdorff(a: np.ndarray, b: np.ndarray, faces: np.ndarray) -> float:
     return float(np.sqrt(max(SurfaceIndex(b, faces).query(a)[0].max(), SurfaceIndex(a, faces).query(b)[0].max())))
 
 
+def fit_errors(res, truth: np.ndarray, posed: np.ndarray, faces: np.ndarray, diag: float
+               ) -> tuple[float, float, float]:
+    """`(cage, model, surface)` errors of a fit over the cage diagonal (see the module docstring)."""
+    cage_err = float(np.linalg.norm(res.cage_vertices - truth, axis=1).max() / diag)
+    return cage_err, hausdorff(res.points, posed) / diag, surface_hausdorff(res.points, posed, faces) / diag
+
+
+def goal_met(model_err: float, cage_err: float, seconds: float, bind_s: float, bound: float = 1.0) -> bool:
+    """The issue's goal: model 5e-3 and cage 2e-2 of the diagonal (times `bound`) within 100 binds."""
+    return model_err <= 5e-3 * bound and cage_err <= 2e-2 * bound and seconds <= 100 * bind_s
+
+
 def models(smoke: bool):
     import trimesh
 
@@ -403,15 +415,13 @@ def main() -> None:
                 start = time.perf_counter()
                 res = fit.fit_cage(binding, target, **kw)
                 warm = time.perf_counter() - start
-            cage_err = float(np.linalg.norm(res.cage_vertices - truth, axis=1).max() / diag)
-            model_err = hausdorff(res.points, posed) / diag
-            surface_err = surface_hausdorff(res.points, posed, _faces) / diag
+            cage_err, model_err, surface_err = fit_errors(res, truth, posed, _faces, diag)
             seen_err = hausdorff(res.points[seen], posed[seen]) / diag
             bound = 1.0 if cond in ("clean", "partial", "sampled", "surface") else 2.0
             if cond == "partial":  # the unseen half is only held by the prior: the goal is for the seen half
                 ok = seen_err <= 5e-3 and warm <= 100 * bind_s
             else:
-                ok = model_err <= 5e-3 * bound and cage_err <= 2e-2 * bound and warm <= 100 * bind_s
+                ok = goal_met(model_err, cage_err, warm, bind_s, bound)
             row = {"model": name, "target": cond, "method": label, "cold s": cold, "s": warm,
                    "bind s": bind_s, "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
                    "surface err": surface_err, "seen err": seen_err if cond == "partial" else "", "goal": "yes" if ok else "no"}
@@ -422,7 +432,7 @@ def main() -> None:
             rows.append(row)
             print_table(rows[-1:])
 
-        # the defaults (and robust=True) over several known deformations of the same model, clean clouds
+        # several known deformations of the same model: clean, noisy and outlier clouds
         n_deform = 1 if args.smoke else args.deformations
         for deform_seed in range(n_deform):
             truth_k = deformed_cage(np.asarray(cage.vertices), deform_seed)
@@ -441,11 +451,9 @@ def main() -> None:
                 start = time.perf_counter()
                 res = fit.fit_cage(binding, cloud_k, **kw)
                 warm = time.perf_counter() - start
-                cage_err = float(np.linalg.norm(res.cage_vertices - truth_k, axis=1).max() / diag)
-                model_err = hausdorff(res.points, posed_k) / diag
-                surface_err = surface_hausdorff(res.points, posed_k, _faces) / diag
+                cage_err, model_err, surface_err = fit_errors(res, truth_k, posed_k, _faces, diag)
                 loss_ratio = chamfer(res.points, cloud_k) / chamfer(posed_k, cloud_k)
-                ok = model_err <= 5e-3 * bound and cage_err <= 2e-2 * bound and warm <= 100 * bind_s
+                ok = goal_met(model_err, cage_err, warm, bind_s, bound)
                 deformation_rows.append({
                     "model": name, "deformation": deform_seed, "target": cond,
                     "mean, max disp": f"{disp_k.mean():.3f}, {disp_k.max():.3f}", "method": label, "s": warm,

@@ -179,12 +179,12 @@ def test_gradient_wrt_boundary_values_matches_finite_differences():
 
     grad = np.asarray(jax.grad(f)(g0))
     assert np.all(np.isfinite(grad)) and np.all(np.isfinite(jax.jit(jax.grad(f))(g0)))
-    _, inactive0 = problem.solve(np.asarray(g0))
+    W, inactive = problem.solve(np.asarray(g0))
     eps, checked = 1e-7, 0
     for _ in range(20):
         d = rng.standard_normal(g0.shape)
         steps = [np.asarray(g0) + s * eps * d for s in (1.0, -1.0)]
-        if not all(np.array_equal(problem.solve(g)[1], inactive0) for g in steps):
+        if not all(np.array_equal(problem.solve(g)[1], inactive) for g in steps):
             continue
         fd = (float(f(steps[0])) - float(f(steps[1]))) / (2 * eps)
         np.testing.assert_allclose(np.vdot(grad, d), fd, rtol=1e-6, atol=1e-8)
@@ -193,7 +193,6 @@ def test_gradient_wrt_boundary_values_matches_finite_differences():
             break
     assert checked == 4, f"only {checked} of 20 directions kept the active set for a step of {eps}"
     # the adjoint solve through cached sparse-LU columns and through per-column factorizations agree
-    W, inactive = problem.solve(np.asarray(g0))
     r = rng.standard_normal(W.shape)
     ref = problem.adjoint(r, inactive)
     for kwargs in ({"dense_limit": 0}, {"reduced": False}):

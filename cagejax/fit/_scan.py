@@ -72,9 +72,9 @@ class ScanSchedule(eqx.Module):
       deformations, the other three local minima (1.04-1.34 times the true model's Chamfer
       distance to the cloud), 15 on four (the fifth at 1.03), 20 on all five; on Spot 10, 15
       and 20 all met it on four with the restart on the plain run's subsets, 20 meets it on five
-      with the restart on other subsets (below). The posed model's normals of the point-to-plane terms keep the
-      neighbours of each stage's first matching (on Spot's 11,714 points the host side of a
-      matching takes 43 ms instead of 69).
+      with the restart on other subsets (below). The posed model's normals of the point-to-plane
+      terms keep the neighbours of each stage's first matching (on Spot's 11,714 points the host
+      side of a matching takes 43 ms instead of 69).
     - `robust_factor`: robust scale over the median residual, per direction of the matches
       (default 10: a smaller scale also
       discounts the parts of the model that are still far from their targets early on, and the
