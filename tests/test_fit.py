@@ -317,6 +317,36 @@ def test_cloud_normals_of_a_sphere_and_a_moving_cloud():
     assert normals.neighbours is not None and len(normals(u[:100])) == 100  # another cloud: new neighbours
 
 
+@pytest.mark.parametrize("scale", [1e-6, 1.0, 1e6])
+def test_closed_form_normals_match_lapack(scale):
+    from cagejax.fit._neighbours import _least_eigenvectors, cloud_normals
+
+    rng = np.random.default_rng(7)
+    n, k = 400, 12
+    spread = np.stack([np.ones(n), rng.uniform(0.05, 1, n), rng.uniform(0, 0.5, n)], axis=1)
+    spread[:100, 2] = 0.0  # planar neighbourhoods
+    spread[100:150, 2] = 1e-9  # nearly planar
+    spread[150:200, 1:] = 0.0  # collinear: the least eigenvalue repeats
+    spread[200:210] = 0.0  # one point repeated k times
+    frames = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0]
+    nb = scale * np.einsum("nkj,nij->nki", rng.normal(size=(n, k, 3)) * spread[:, None], frames)
+    nb += scale * rng.normal(size=(n, 1, 3))
+    points = nb.reshape(-1, 3)
+    idx = np.arange(n * k).reshape(n, k)
+    normals = cloud_normals(points, neighbours=idx)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
+    centred = nb - nb.mean(axis=1, keepdims=True)
+    vals, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+    simple = (vals[:, 1] - vals[:, 0]) > 1e-3 * vals[:, 2]
+    assert simple[:150].all() and not simple[150:210].any() and simple.sum() > 300
+    np.testing.assert_allclose(np.abs(np.sum(normals * vecs[:, :, 0], axis=1))[simple], 1.0, atol=1e-10)
+    line = vecs[150:200, :, 2]  # collinear: any unit vector across the line
+    np.testing.assert_allclose(np.sum(normals[150:200] * line, axis=1), 0.0, atol=1e-6)
+    _, ok = _least_eigenvectors(np.stack([np.einsum("nk,nk->n", centred[..., i], centred[..., j])
+                                          for i, j in [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]]))
+    assert ok[:150].all() and not ok[150:210].any() and ok[210:].all()
+
+
 @pytest.mark.parametrize("loss,robust,one_sided", [("chamfer", "geman_mcclure", False), ("chamfer", "huber", True),
                                                    ("point_to_surface", "trimmed", False)])
 def test_robust_loss_gradients_match_finite_differences(setup, loss, robust, one_sided):

@@ -50,13 +50,48 @@ def cloud_neighbours(points: np.ndarray, k: int = 12) -> np.ndarray:
 
 def cloud_normals(points: np.ndarray, k: int = 12, neighbours: np.ndarray | None = None) -> np.ndarray:
     """Unit normals of a point cloud, up to sign: the least-variance direction of each point's
-    `k` nearest neighbours (Hoppe et al. 1992, Sec. 3.2), or of the given `neighbours (n, k)`."""
+    `k` nearest neighbours (Hoppe et al. 1992, Sec. 3.2), or of the given `neighbours (n, k)`.
+    The eigenvectors are in closed form (`_least_eigenvectors`), LAPACK's `eigh` only where the
+    least eigenvalue repeats."""
     points = np.asarray(points, dtype=np.float64)
     idx = cloud_neighbours(points, k) if neighbours is None else neighbours
     nb = points[idx]
     nb -= nb.mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
-    return vecs[:, :, 0]
+    x, y, z = nb[..., 0], nb[..., 1], nb[..., 2]
+    cov = np.stack([(x * x).sum(1), (y * y).sum(1), (z * z).sum(1), (x * y).sum(1), (x * z).sum(1), (y * z).sum(1)])
+    normals, ok = _least_eigenvectors(cov)
+    if not ok.all():  # a repeated least eigenvalue (e.g. collinear neighbours): LAPACK for those
+        bad = np.flatnonzero(~ok)
+        _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nb[bad], nb[bad]))
+        normals[bad] = vecs[:, :, 0]
+    return normals
+
+
+def _least_eigenvectors(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit eigenvectors `(n, 3)` of the least eigenvalues of symmetric 3x3 matrices given by
+    their entries `(6, n)` (xx, yy, zz, xy, xz, yz), and where they are well defined. The
+    eigenvalue solves the characteristic cubic in trigonometric form (Smith 1961); the vector is
+    the largest cross product of two rows of `C - lambda I`. Not well defined where the two least
+    eigenvalues (nearly) coincide, e.g. collinear points."""
+    a, b, c, d, e, f = cov
+    q = (a + b + c) / 3
+    p = np.sqrt(((a - q) ** 2 + (b - q) ** 2 + (c - q) ** 2 + 2 * (d * d + e * e + f * f)) / 6)
+    safe = np.where(p > 0, p, 1.0)
+    det = (a - q) * ((b - q) * (c - q) - f * f) - d * (d * (c - q) - f * e) + e * (d * f - (b - q) * e)
+    phi = np.arccos(np.clip(det / (2 * safe**3), -1.0, 1.0)) / 3
+    lam = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    r0 = np.stack([a - lam, d, e], axis=1)
+    r1 = np.stack([d, b - lam, f], axis=1)
+    r2 = np.stack([e, f, c - lam], axis=1)
+    cands = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], axis=1)
+    norms = np.linalg.norm(cands, axis=2)
+    best = norms.argmax(axis=1)
+    rows = np.arange(len(best))
+    norm = norms[rows, best]
+    # the two least eigenvalues are 2 sqrt(3) p sin(phi) apart, and arccos loses accuracy near
+    # phi = 0: the vector is accurate to about eps / phi^2, so LAPACK takes those with phi < 1e-3
+    ok = (norm > 1e-10 * np.maximum(3 * q, 1e-300) ** 2) & (phi > 1e-3)
+    return cands[rows, best] / np.where(ok, norm, 1.0)[:, None], ok
 
 
 class MovingCloudNormals:
