@@ -9,7 +9,8 @@ cage-vertex displacement is 8% of the cage diagonal), then 5,000 of the deformed
 in random order: clean, with Gaussian noise (0.2% of the diagonal per coordinate), or with 5% of
 them replaced by outliers uniform in the bounding box, or a partial scan (the half of the
 points on one side of a plane); `sampled` is 5,000 points uniform on the deformed surface instead
-(a scan samples the surface, not the model's vertices). Models: Spot subdivided once (11,714
+(a scan samples the surface, not the model's vertices), `half scan` those of them on the partial
+scan's side. Models: Spot subdivided once (11,714
 vertices, its 120-vertex cage), a four-legged creature with a head, ears and a tail (11,462
 vertices, an 80-vertex cage from `cages.generate`), and a lumpy asymmetric blob (10,242 vertices,
 a 58-vertex box cage of 6 x 2 x 2 quads): a smooth surface with few features, where a scan fixes
@@ -394,12 +395,16 @@ def main() -> None:
                  ("partial", "scan one_sided=True", dict(one_sided=True)),
                  ("partial", "scan one_sided, trimmed", dict(one_sided=True, robust="trimmed")),
                  ("sampled", "scan (defaults)", {}),
+                 ("sampled", "scan one_sided, model_faces", dict(one_sided=True, model_faces=_faces)),
+                 ("half scan", "scan one_sided, model_faces", dict(one_sided=True, model_faces=_faces)),
                  ("surface", "point_to_surface (defaults)", dict(loss="point_to_surface", target_faces=_faces))]
         if args.smoke:
             runs = runs[:2]
         targets["surface"] = posed
         targets["sampled"] = surface_samples(posed, _faces, n_cloud, np.random.default_rng(1))
-        seen = (posed - posed.mean(axis=0)) @ np.array([0.3, 0.2, 1.0]) > 0  # the side the partial scan sees
+        side = np.array([0.3, 0.2, 1.0])
+        seen = (posed - posed.mean(axis=0)) @ side > 0  # the side the partial scan sees
+        targets["half scan"] = targets["sampled"][(targets["sampled"] - posed.mean(axis=0)) @ side > 0]
         for cond, label, kw in runs:
             kw = dict(loss="chamfer") | kw
             if args.smoke and "solver" not in kw:
@@ -417,14 +422,15 @@ def main() -> None:
                 warm = time.perf_counter() - start
             cage_err, model_err, surface_err = fit_errors(res, truth, posed, _faces, diag)
             seen_err = hausdorff(res.points[seen], posed[seen]) / diag
-            bound = 1.0 if cond in ("clean", "partial", "sampled", "surface") else 2.0
-            if cond == "partial":  # the unseen half is only held by the prior: the goal is for the seen half
+            bound = 1.0 if cond in ("clean", "partial", "sampled", "surface", "half scan") else 2.0
+            partial = cond in ("partial", "half scan")
+            if partial:  # the unseen half is only held by the prior: the goal is for the seen half
                 ok = seen_err <= 5e-3 and warm <= 100 * bind_s
             else:
                 ok = goal_met(model_err, cage_err, warm, bind_s, bound)
             row = {"model": name, "target": cond, "method": label, "cold s": cold, "s": warm,
                    "bind s": bind_s, "x bind": warm / bind_s, "cage": cage_err, "model err": model_err,
-                   "surface err": surface_err, "seen err": seen_err if cond == "partial" else "", "goal": "yes" if ok else "no"}
+                   "surface err": surface_err, "seen err": seen_err if partial else "", "goal": "yes" if ok else "no"}
             if kw.get("solver") == "descent":
                 row["s"] = warm * 500 / kw["steps"]  # the 500-step fit, projected from the steps run
                 row["x bind"] = row["s"] / bind_s

@@ -291,6 +291,84 @@ def test_scan_point_to_surface(scan_case):
     assert np.all(np.isfinite(res.loss_history)) and np.isfinite(res.cage_vertices).all()
 
 
+def _surface_samples(vertices, faces, n, rng):
+    corners = vertices[faces]
+    area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    tri = corners[rng.choice(len(faces), n, p=area / area.sum())]
+    a, b = rng.random((2, n))
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    return tri[:, 0] + a[:, None] * (tri[:, 1] - tri[:, 0]) + b[:, None] * (tri[:, 2] - tri[:, 0])
+
+
+def test_model_faces_term_vanishes_at_the_true_pose():
+    """A cloud sampled anywhere on a posed surface: with `model_faces` the target-to-model term is
+    zero at the true pose; to the nearest vertices it is not, and it prefers a shrunk model."""
+    sphere = shapes.icosphere(3)
+    v, faces = np.asarray(sphere.vertices) * [1.0, 0.8, 0.6], np.asarray(sphere.triangles)
+    cloud = _surface_samples(v, faces, 3000, np.random.default_rng(3))
+    cage = shapes.box(divisions=(2, 2, 2))
+    binding = cj.bind(v, cage)
+    x = np.asarray(cage.vertices)
+
+    def loss(vertices, **kw):
+        return float(fit.fitting_loss(binding, vertices, cloud, loss="chamfer", one_sided=True, **kw)[0])
+
+    on_surface, to_vertices = loss(x, model_faces=faces), loss(x)
+    assert on_surface < 1e-28 and to_vertices > 1e-5, (on_surface, to_vertices)
+    assert loss(0.995 * x) < to_vertices  # nearest vertices: a shrunk model fits better than the truth
+    assert loss(0.995 * x, model_faces=faces) > 1e-7
+
+
+def test_model_faces_gradients_match_finite_differences(setup):
+    from cagejax.fit._losses import Matches, data_term
+
+    cage, _, truth = setup
+    sphere = shapes.icosphere(1, radius=0.7)
+    model, faces = np.asarray(sphere.vertices), np.asarray(sphere.triangles)
+    binding = cj.bind(model, cage)
+    rng = np.random.default_rng(8)
+    target = _surface_samples(model * [1.1, 0.9, 1.0], faces, 50, rng)
+    x0 = 0.5 * (np.asarray(cage.vertices) + truth)
+    for one_sided in (False, True):
+        f = jax.jit(lambda x, one_sided=one_sided: fit.fitting_loss(
+            binding, x, target, loss="chamfer", model_faces=faces, one_sided=one_sided, rigidity=0.5)[0])
+        check_grads(f, (x0,), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
+    # the scan solver's matches: fixed barycentric points on the posed triangles, with a point-to-plane term
+    weights = rng.dirichlet(np.ones(3), 50)
+    normals = rng.normal(size=(50, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    matches = Matches(jnp.asarray(rng.integers(0, 50, len(model))), jnp.asarray(faces[rng.integers(0, len(faces), 50)]),
+                      plane=jnp.asarray(10.0), model_normals=jnp.asarray(normals), scales=jnp.asarray([0.3, 0.05]),
+                      target_weights=jnp.asarray(weights))
+    g = jax.jit(lambda x: data_term("chamfer", binding.deform(x), jnp.asarray(target), None, 2.0,
+                                    robust="geman_mcclure", one_sided=True, matches=matches))
+    check_grads(g, (x0,), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
+    with pytest.raises(cj.CagejaxError, match="model_faces must be"):
+        fit.fitting_loss(binding, x0, target, loss="chamfer", model_faces=faces + len(model))
+    with pytest.raises(cj.OptionError, match="model_faces applies"):
+        fit.fitting_loss(binding, x0, binding.deform(x0), model_faces=faces)
+
+
+@pytest.mark.slow
+def test_scan_fit_to_surface_samples(scan_case):
+    """A cloud sampled on the deformed surface: `one_sided` with `model_faces` brings the posed
+    surface closer to the true one than two-sided `chamfer` to the nearest vertices."""
+    from scipy.spatial import cKDTree
+
+    cage, binding, truth, posed, _, rng_state = scan_case
+    faces = np.asarray(shapes.icosphere(3).triangles)
+    cloud = _surface_samples(posed, faces, 1500, _rng(rng_state))
+    schedule = fit.ScanSchedule(rigidity=(1.0, 0.01, 1e-3), samples=(None,) * 3, plane=(1000.0, 100.0, 10.0),
+                                iterations=8, robust_restart=False)
+    errors = []
+    for kw in ({}, {"model_faces": faces, "one_sided": True}):
+        res = fit.fit_cage(binding, cloud, loss="chamfer", solver=schedule, **kw)
+        assert np.isfinite(res.cage_vertices).all() and np.all(np.isfinite(res.loss_history))
+        errors.append(cKDTree(posed).query(res.points)[0].max() / cage.diagonal())
+    assert errors[1] < 0.6 * errors[0], errors
+
+
 def test_align_to_scan_recovers_a_similarity():
     rng = np.random.default_rng(5)
     u = np.asarray(shapes.icosphere(2).vertices)

@@ -30,7 +30,7 @@ class FitObjective(eqx.Module):
     """The objective of `fit_cage` and `fitting_loss`, as one frozen value: `loss`,
     `target_faces`, `constraints` and the term weights `constraint_weight`, `data_weight`,
     `smoothness`, `edge_length`, `rigidity`; `symmetry`; the robust penalty `robust`,
-    `robust_scale`, `trim`; `one_sided` (each as described in `fit_cage`). Both functions take
+    `robust_scale`, `trim`; `one_sided`; `model_faces` (each as described in `fit_cage`). Both functions take
     these fields as keywords too, which override those of a given objective."""
 
     loss: str = eqx.field(static=True, default="correspondence")
@@ -46,6 +46,7 @@ class FitObjective(eqx.Module):
     robust_scale: float = 0.01
     trim: float = 0.1
     one_sided: bool = False
+    model_faces: Any = None
 
 
 def _objective(objective: FitObjective | None, options: dict) -> FitObjective:
@@ -72,6 +73,7 @@ class _FitData(eqx.Module):
     robust_scale: Array
     trim: Array
     matches: Matches | None = None
+    model_faces: Array | None = None
 
 
 def _cage_from_params(u, data):
@@ -94,7 +96,7 @@ def _fit_loss_fn(kind: str, robust: str = "none", one_sided: bool = False):
         posed = data.binding.deform(x)
         terms = {"data": data_term(kind, posed, data.target, data.target_corners, data.scale, robust=robust,
                                    robust_scale=data.robust_scale, trim=data.trim, one_sided=one_sided,
-                                   matches=data.matches)}
+                                   matches=data.matches, model_faces=data.model_faces)}
         if data.constraint_index is not None:
             diff = posed[data.constraint_index] - data.constraint_position
             terms["constraints"] = jnp.mean(jnp.sum(diff**2, axis=1)) / data.scale**2
@@ -178,7 +180,19 @@ def _prepare_fit(binding, target, objective: FitObjective):
         symmetry=_symmetry(np.asarray(binding.cage.vertices), o.symmetry),
         robust_scale=jnp.asarray(robust_scale, dtype=dtype),
         trim=jnp.asarray(trim, dtype=dtype),
+        model_faces=None if o.model_faces is None else _model_faces(o.model_faces, loss, binding.n_points),
     )
+
+
+def _model_faces(model_faces, loss: str, n_points: int) -> Array:
+    if loss == "correspondence":
+        raise OptionError("model_faces applies to the nearest-neighbour losses 'chamfer' and 'point_to_surface'")
+    faces = np.asarray(model_faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0 or not np.issubdtype(faces.dtype, np.integer) \
+            or faces.min() < 0 or faces.max() >= n_points:
+        raise CagejaxError(f"model_faces must be (f, 3) integer indices into the {n_points} bound points, got "
+                           f"{faces.dtype} array of shape {faces.shape}")
+    return jnp.asarray(faces, dtype=jnp.int32)
 
 
 def fitting_loss(
@@ -239,6 +253,11 @@ def fit_cage(
       uses this as its floor) or trimmed fraction `trim` (default 0.1).
     - `one_sided`: keep only the target-to-model term of `chamfer`/`point_to_surface`, for
       partial scans (unseen parts of the model have nothing to match).
+    - `model_faces`: `(f, 3)` triangles over the bound points: the target-to-model term measures
+      the distance to the posed surface instead of to the nearest posed point. For scans, whose
+      points lie anywhere on the surface rather than on the model's vertices: there the nearest
+      vertex is a biased match and plain `chamfer` prefers a wrong (shrunk) model; with
+      `one_sided=True` as well the objective is zero at the true pose (see `bench_fitting.py`).
     - `solver`: `"auto"` (the default: `ScanSchedule()` for `chamfer` and `point_to_surface`,
       `"descent"` for `correspondence`), `"descent"` (`steps` steps of `optimizer` on the whole
       objective in one jitted `lax.scan`, nearest neighbours searched densely at every step), or

@@ -168,26 +168,30 @@ class Matches(eqx.Module):
     plane: Array | None = None  # weight of the point-to-plane terms
     model_normals: Array | None = None  # (m, 3) normal of the posed model at each target point's match
     scales: Array | None = None  # (2,) robust scales of the model-to-target and target-to-model residuals
+    target_weights: Array | None = None  # (m, 3) with target_to_model (m, 3): the nearest point of the
+    # posed surface to each target point, as barycentric coordinates on the posed triangle's corners
 
 
 def data_term(kind: str, posed, target, corners, scale, *, robust: str = "none", robust_scale=0.0, trim=0.0,
-              one_sided: bool = False, matches: Matches | None = None) -> Array:
+              one_sided: bool = False, matches: Matches | None = None, model_faces: Array | None = None) -> Array:
     """Data term of the fitting losses, relative to the diagonal `scale`.
 
     `correspondence`: `mean_i |p_i - t_i|^2`. `chamfer`: the symmetric Chamfer distance
     `mean_i rho(min_j |p_i - t_j|^2) + mean_j rho(min_i |t_j - p_i|^2)`. `point_to_surface`: the
     first term with the distance to the target surface `corners (f, 3, 3)` instead. `one_sided`
     keeps only the target-to-model term (a partial scan sees part of the shape: the model's
-    unseen points have nothing to match). The nearest neighbours are found by a dense search
-    without gradient, or taken from `matches`; the distance to them is differentiated."""
+    unseen points have nothing to match). With the model's triangles `model_faces (f, 3)` the
+    target-to-model term takes the distance to the posed surface instead of its nearest vertex:
+    zero at the true pose for a target sampled anywhere on the surface (a scan), where the
+    nearest vertex is biased. The nearest neighbours are found by a dense search without gradient,
+    or taken from `matches`; the distance to them is differentiated."""
     p, t = posed / scale, target / scale
     if kind == "correspondence":
         return robust_mean(jnp.sum((p - t) ** 2, axis=1), robust, robust_scale, trim)
     s_fwd = s_back = robust_scale
     if matches is not None and matches.scales is not None:
         s_fwd, s_back = matches.scales[0], matches.scales[1]
-    back = residuals_to_model(t, p, matches)
-    back = robust_mean(back, robust, s_back, trim)
+    back = robust_mean(residuals_to_model(t, p, matches, model_faces), robust, s_back, trim)
     if one_sided:
         return back
     return robust_mean(residuals_to_target(kind, p, t, corners, scale, matches), robust, s_fwd, trim) + back
@@ -199,11 +203,19 @@ def _with_plane(diff, normals, plane):
     return r2 if normals is None else r2 + plane * jnp.sum(diff * normals, axis=1) ** 2
 
 
-def residuals_to_model(t, p, matches: Matches | None) -> Array:
+def residuals_to_model(t, p, matches: Matches | None, model_faces: Array | None = None) -> Array:
     """Squared residuals of the target points `t` to their nearest posed points `p` (both relative
-    to the diagonal), with the point-to-plane term of `matches` (posed-model normals) if any."""
+    to the diagonal), or to the posed surface of `model_faces`, with the point-to-plane term of
+    `matches` (posed-model normals) if any. Matches to the surface keep the matched point's
+    barycentric coordinates, so that it moves with its triangle (point-to-point ICP on a mesh)."""
+    if matches is None and model_faces is not None:
+        corners = p[model_faces]
+        return matched_triangle_sq(t, corners[_nearest_triangle(t, corners)])
     if matches is None:
         return jnp.sum((t - p[_nearest_index(t, p)]) ** 2, axis=1)
+    if matches.target_weights is not None:
+        matched = jnp.einsum("mk,mki->mi", matches.target_weights, p[matches.target_to_model])
+        return _with_plane(t - matched, matches.model_normals, matches.plane)
     return _with_plane(t - p[matches.target_to_model], matches.model_normals, matches.plane)
 
 

@@ -37,6 +37,31 @@ class SurfaceIndex:
         return np.asarray(d), np.asarray(i, dtype=np.int32)
 
 
+def nearest_on_triangles(queries: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+    """`(squared distances, corner indices (n, 3), barycentric coordinates (n, 3), unit normals
+    (n, 3))` of the nearest point of the triangle mesh for each query (libigl's AABB tree)."""
+    import igl
+
+    vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+    d, i, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(queries, dtype=np.float64), vertices,
+                                                    np.ascontiguousarray(faces, dtype=np.int64))
+    corners = np.asarray(faces)[np.asarray(i)]
+    a, b, c = (vertices[corners[:, k]] for k in range(3))
+    e1, e2, q = b - a, c - a, np.asarray(closest) - a
+    g11, g12, g22 = np.sum(e1 * e1, 1), np.sum(e1 * e2, 1), np.sum(e2 * e2, 1)
+    r1, r2 = np.sum(q * e1, 1), np.sum(q * e2, 1)
+    det = g11 * g22 - g12 * g12
+    ok = det > 1e-300
+    det = np.where(ok, det, 1.0)
+    w1 = np.where(ok, (g22 * r1 - g12 * r2) / det, 1 / 3)
+    w2 = np.where(ok, (g11 * r2 - g12 * r1) / det, 1 / 3)
+    weights = np.clip(np.stack([1 - w1 - w2, w1, w2], axis=1), 0.0, 1.0)
+    weights /= weights.sum(axis=1, keepdims=True)
+    normal = np.cross(e1, e2)
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    return np.asarray(d), corners.astype(np.int32), weights, normal / np.where(length > 0, length, 1.0)
+
+
 def nearest(queries: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`(squared distances, indices)` of the nearest of `points` for each query (a fresh KD-tree)."""
     return PointIndex(points).query(queries)

@@ -10,7 +10,7 @@ cage, under large deformations.
    stages) and an as-rigid-as-possible cage prior (Sorkine & Alexa 2007) whose weight decreases
    stage by stage, ending with free vertices. Within a stage, `iterations` times: match nearest
    neighbours on the host (a KD-tree over the target built once, one over the posed points, or
-   libigl's AABB tree over the target triangles), then `inner_steps` L-BFGS steps on the loss
+   libigl's AABB tree over the target triangles or the posed ones, with `model_faces`), then `inner_steps` L-BFGS steps on the loss
    with those matches fixed (one jitted `lax.scan`; the matched distances are differentiated).
 
 The stiff prior first recovers the large, smooth part of the deformation, where nearest neighbours
@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from .._errors import OptionError
 from .._registry import get_method
 from ._losses import Matches
-from ._neighbours import MovingCloudNormals, PointIndex, SurfaceIndex, cloud_normals
+from ._neighbours import MovingCloudNormals, PointIndex, SurfaceIndex, cloud_normals, nearest_on_triangles
 from ._optimize import make_optimizer, optimize
 
 ALIGNMENTS = ("similarity", "rigid", "translation", "none")
@@ -57,9 +57,12 @@ class ScanSchedule(eqx.Module):
       (or 1e-3 in all three last stages) biases the fit toward the rest shape and loses one (all).
     - `samples`: model points per stage (`None`: all), coarse to fine.
     - `plane`: weight per stage of a point-to-plane term (Chen & Medioni 1992) added to each
-      squared residual of two-sided `chamfer`, `|d|^2 + plane (d . n)^2`: for the model-to-target
+      squared residual of `chamfer`, `|d|^2 + plane (d . n)^2`: for the model-to-target
       matches `n` is the normal of the target cloud, for the target-to-model matches that of the
-      posed model (both by local PCA, Hoppe et al. 1992). A large weight lets ICP converge along
+      posed model (both by local PCA, Hoppe et al. 1992; with `model_faces`, that of the matched
+      posed triangle). One-sided fits have the target-to-model term alone: on the half scans of
+      `bench_fitting.py` its point-to-plane part took the seen half of Spot from 0.0078 of the
+      diagonal to 0.0039 and that of the creature from 0.087 to 0.013. A large weight lets ICP converge along
       the surface but leaves the model free to slide within it; the last stage lowers it so that
       the plain distances pin that sliding down. Default `(1000, 1000, 1000, 100, 1000, 10)`:
       on Spot with a 5,000-point cloud (`bench_fitting.py`, deformation 2) the posed model ends
@@ -203,14 +206,19 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
     stage_loss_fn = _fit_loss_fn(kind, "geman_mcclure" if robust == "none" else robust, one_sided)
     lbfgs = make_optimizer("lbfgs", 1.0)
     to_target = SurfaceIndex(target, target_faces) if kind == "point_to_surface" else PointIndex(target)
-    normals = cloud_normals(target) if kind == "chamfer" and not one_sided else None
+    normals = cloud_normals(target) if kind == "chamfer" and not one_sided else None  # of the target cloud
     linear = get_method(binding.method).pose is None and data.constraint_index is None
     floor = float(data.robust_scale)
     u0 = u
+    model_faces = None if data.model_faces is None else np.asarray(data.model_faces)
 
     def match(d, u, plane, robust_scales=True, model_normals=cloud_normals):
+        if kind != "chamfer":
+            plane = 0.0
+        # the posed surface in the stages that pose all the model's points
+        faces = model_faces if d.binding.n_points == binding.n_points else None
         return _match(d, u, to_target, target, scale, schedule, floor, one_sided, _cage_from_params, normals,
-                      plane, robust_scales, model_normals)
+                      plane, robust_scales, model_normals, faces)
 
     def run_stages(robust_scales: bool, subset_seed: int = 1):
         rng = np.random.default_rng(schedule.seed + subset_seed)
@@ -250,32 +258,42 @@ def scan_fit(data, schedule: ScanSchedule, *, kind: str, robust: str, one_sided:
 
 
 def _match(data, u, to_target, target, scale, schedule, floor, one_sided, cage_from_params, normals, plane,
-           robust_scales, estimate_normals):
-    """Nearest neighbours both ways at the current cage, the normals of the point-to-plane terms
-    (the posed model's by `estimate_normals`, e.g. a `MovingCloudNormals`), and the robust scale of
-    each direction from its own residuals (infinite, for plain least squares, unless
-    `robust_scales`)."""
+           robust_scales, estimate_normals, model_faces=None):
+    """Nearest neighbours both ways at the current cage (of the target points on the posed
+    `model_faces`, when given), the normals of the point-to-plane terms (the target cloud's
+    `normals`; the posed model's by `estimate_normals`, e.g. a `MovingCloudNormals`, or its
+    triangles'), and the robust scale of each direction from its own residuals (infinite, for
+    plain least squares, unless `robust_scales`)."""
     dtype = data.rest.dtype
     x = cage_from_params(u, data)
     posed = np.asarray(_deform(data.binding, x), dtype=np.float64)
-    d_back, tm = PointIndex(posed).query(target)
-    use_plane = normals is not None and plane > 0
+    use_plane = plane > 0
+    weights = None
+    if model_faces is not None:
+        d_back, tm, weights, model_normals = nearest_on_triangles(target, posed, model_faces)
+        matched = np.einsum("mk,mki->mi", weights, posed[tm])
+    else:
+        d_back, tm = PointIndex(posed).query(target)
+        matched = posed[tm]
+        if use_plane:
+            model_normals = estimate_normals(posed)[tm]
     if use_plane:
-        model_normals = estimate_normals(posed)[tm]
-        d_back = d_back + plane * np.sum((target - posed[tm]) * model_normals, axis=1) ** 2
+        d_back = d_back + plane * np.sum((target - matched) * model_normals, axis=1) ** 2
     r_back = np.sqrt(d_back) / scale
     sigmas = [max(floor, schedule.robust_factor * float(np.median(r_back)))] * 2
     mt = np.zeros(len(posed), dtype=np.int32)
     if not one_sided:
         d_fwd, mt = to_target.query(posed)
-        if use_plane:
+        if use_plane and normals is not None:
             d_fwd = d_fwd + plane * np.sum((posed - target[mt]) * normals[mt], axis=1) ** 2
         sigmas[0] = max(floor, schedule.robust_factor * float(np.median(np.sqrt(d_fwd) / scale)))
     match_scales = sigmas if robust_scales else [np.inf, np.inf]
-    matches = Matches(jnp.asarray(mt), jnp.asarray(tm), scales=jnp.asarray(match_scales, dtype=dtype))
+    matches = Matches(jnp.asarray(mt), jnp.asarray(tm), scales=jnp.asarray(match_scales, dtype=dtype),
+                      target_weights=None if weights is None else jnp.asarray(weights, dtype=dtype))
     if use_plane:
         matches = eqx.tree_at(lambda m: (m.normals, m.plane, m.model_normals), matches,
-                              (jnp.asarray(normals[mt], dtype=dtype), jnp.asarray(plane, dtype=dtype),
-                               jnp.asarray(model_normals, dtype=dtype)), is_leaf=lambda v: v is None)
+                              (None if normals is None else jnp.asarray(normals[mt], dtype=dtype),
+                               jnp.asarray(plane, dtype=dtype), jnp.asarray(model_normals, dtype=dtype)),
+                              is_leaf=lambda v: v is None)
     return eqx.tree_at(lambda d: (d.matches, d.robust_scale), data, (matches, jnp.asarray(sigmas[0], dtype=dtype)),
                        is_leaf=lambda v: v is None)
