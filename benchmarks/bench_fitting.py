@@ -41,51 +41,57 @@ The nearest-neighbour table times one matching both ways (posed model to cloud a
 SciPy's KD-tree on the host against the dense chunked JAX search that the descent solver uses.
 
 Measured on the otherwise idle 2-core machine. This VM's speed drifts, also within a run: the
-same warm Spot bind took 0.26-0.62 s between fits of this run (0.25-0.87 s on other days), the
-creature's 0.15-0.49 s, the blob's 0.11-0.26 s; each `x bind` is against the bind timed just
+same warm Spot bind took 0.25-0.41 s between fits of this run (0.25-0.87 s on other days), the
+creature's 0.14-0.23 s, the blob's 0.10-0.26 s; each `x bind` is against the bind timed just
 before that fit:
 
-    model     target    method                         cold s  s      bind s  x bind  cage      model err  surface err  seen err  goal
-    --------  --------  -----------------------------  ------  -----  ------  ------  --------  ---------  -----------  --------  -------------------
-    spot      clean     descent adam, 10 of 500 steps  12.69   634.5  0.4051  1566    0.1813    0.07514    0.07485                no (projected time)
-    spot      clean     scan (defaults)                45.95   21.67  0.4808  45.08   0.005271  0.002239   0.001324               yes
-    spot      noise     scan (defaults)                23.52   19.4   0.309   62.79   0.01959   0.005781   0.002875               yes
-    spot      outliers  scan (defaults)                15.74   24.9   0.2585  96.32   0.664     0.261      0.261                  no
-    spot      outliers  scan robust=True               13.11   11.22  0.3004  37.35   0.004491  0.002039   0.001104               yes
-    spot      outliers  scan robust='trimmed'          39.07   19.37  0.3608  53.69   0.02479   0.007523   0.001718               yes
-    spot      noise     scan robust=True               11.15   10.21  0.5374  18.99   0.01939   0.005816   0.002877               yes
-    spot      partial   scan one_sided=True            26.58   10.46  0.4454  23.48   0.2519    0.1447     0.1445       0.007792  no
-    spot      partial   scan one_sided, trimmed        26.92   9.638  0.3288  29.31   0.2607    0.1481     0.1481       0.01249   no
-    spot      sampled   scan (defaults)                25.12   22.2   0.296   74.98   0.03081   0.00901    0.008985               no
-    spot      surface   point_to_surface (defaults)    62.14   32.17  0.3807  84.51   0.0722    0.008212   0.006618               no
-    creature  clean     descent adam, 10 of 500 steps  12.62   631    0.2278  2770    0.2396    0.09256    0.09247                no (projected time)
-    creature  clean     scan (defaults)                45.57   18.23  0.2159  84.46   0.006067  0.00314    0.001165               yes
-    creature  noise     scan (defaults)                20.62   17.87  0.2272  78.65   0.01598   0.005192   0.004066               yes
-    creature  outliers  scan (defaults)                17.36   21.72  0.1917  113.3   0.5398    0.2071     0.2071                 no
-    creature  outliers  scan robust=True               12.45   12.28  0.3732  32.9    0.006498  0.003553   0.0008011              yes
-    creature  outliers  scan robust='trimmed'          43.31   16.84  0.1979  85.11   0.0136    0.005911   0.0008866              yes
-    creature  noise     scan robust=True               8.562   7.417  0.2171  34.17   0.02001   0.006097   0.004009               yes
-    creature  partial   scan one_sided=True            24.55   9.378  0.2199  42.65   0.319     0.1416     0.1416       0.08682   no
-    creature  partial   scan one_sided, trimmed        27.51   6.64   0.215   30.88   0.2541    0.1038     0.1037       0.05869   no
-    creature  sampled   scan (defaults)                17.16   22.63  0.1928  117.4   0.0181    0.005789   0.003439               no
-    creature  surface   point_to_surface (defaults)    66.15   26.19  0.4897  53.48   0.02075   0.00736    0.002416               no
-    blob      clean     descent adam, 10 of 500 steps  9.972   498.6  0.1168  4269    0.2579    0.02338    0.02266                no (projected time)
-    blob      clean     scan (defaults)                30.09   11.64  0.1545  75.33   0.07491   0.007626   0.0005906              no
-    blob      noise     scan (defaults)                15.8    15.51  0.1054  147.1   0.08734   0.00813    0.0008782              no
-    blob      outliers  scan (defaults)                14.06   14.17  0.156   90.88   0.07361   0.007522   0.0004646              no
-    blob      outliers  scan robust=True               8.796   9.61   0.2473  38.86   0.07586   0.007714   0.0005738              no
-    blob      outliers  scan robust='trimmed'          35.37   13.13  0.1422  92.37   0.07715   0.007691   0.0006131              no
-    blob      noise     scan robust=True               7.439   8.205  0.1119  73.3    0.07093   0.009386   0.001233               no
-    blob      partial   scan one_sided=True            22.65   6.076  0.1561  38.91   0.1295    0.04596    0.04594      0.03735   no
-    blob      partial   scan one_sided, trimmed        26.27   4.575  0.1536  29.78   0.1352    0.0416     0.04157      0.03226   no
-    blob      sampled   scan (defaults)                14.86   15.31  0.1187  128.9   0.06229   0.009651   0.0005128              no
-    blob      surface   point_to_surface (defaults)    46.23   21.36  0.1067  200.1   0.1005    0.009534   0.004185               no
+    model     target     method                         cold s  s      bind s   x bind  cage      model err  surface err  seen err  goal
+    --------  ---------  -----------------------------  ------  -----  -------  ------  --------  ---------  -----------  --------  -------------------
+    spot      clean      descent adam, 10 of 500 steps  9.811   490.5  0.2486   1973    0.1813    0.07514    0.07485                no (projected time)
+    spot      clean      scan (defaults)                35.98   15.17  0.2779   54.6    0.005231  0.002239   0.001326               yes
+    spot      noise      scan (defaults)                14.41   17.95  0.2748   65.34   0.01942   0.005801   0.002876               yes
+    spot      outliers   scan (defaults)                15.83   18.42  0.41     44.94   0.6696    0.2614     0.2614                 no
+    spot      outliers   scan robust=True               8.662   7.474  0.3449   21.67   0.004522  0.00203    0.001103               yes
+    spot      outliers   scan robust='trimmed'          27.69   15.12  0.2847   53.1    0.02577   0.007399   0.001742               yes
+    spot      noise      scan robust=True               7.106   7.145  0.2832   25.23   0.0197    0.006144   0.003142               yes
+    spot      partial    scan one_sided=True            24.55   10.93  0.2783   39.29   0.2615    0.1463     0.1461       0.003918  yes
+    spot      partial    scan one_sided, trimmed        22.08   6.486  0.2557   25.37   0.2637    0.15       0.15         0.01      no
+    spot      sampled    scan (defaults)                13.96   14.61  0.2802   52.13   0.03093   0.008992   0.008965               no
+    spot      sampled    scan one_sided, model_faces    25.25   14.39  0.2663   54.03   0.01351   0.007802   0.002478               no
+    spot      half scan  scan one_sided, model_faces    26.05   12.81  0.2959   43.29   0.2637    0.1476     0.1474       0.007585  no
+    spot      surface    point_to_surface (defaults)    43.17   23.81  0.2996   79.47   0.0722    0.008212   0.006618               no
+    creature  clean      descent adam, 10 of 500 steps  10.59   529.3  0.1579   3352    0.2396    0.09256    0.09247                no (projected time)
+    creature  clean      scan (defaults)                27.81   11.18  0.2219   50.39   0.008383  0.003159   0.001148               yes
+    creature  noise      scan (defaults)                10.65   11.47  0.1518   75.54   0.01668   0.005848   0.003691               yes
+    creature  outliers   scan (defaults)                12.38   12.67  0.2336   54.27   0.5133    0.1907     0.1906                 no
+    creature  outliers   scan robust=True               6.445   7.057  0.1843   38.28   0.006488  0.003545   0.0007926              yes
+    creature  outliers   scan robust='trimmed'          29.88   13.98  0.1877   74.48   0.01357   0.005906   0.0008772              yes
+    creature  noise      scan robust=True               6.973   6.803  0.1944   34.99   0.01959   0.006024   0.003705               yes
+    creature  partial    scan one_sided=True            22.37   7.788  0.1879   41.45   0.1062    0.07609    0.07608      0.01268   no
+    creature  partial    scan one_sided, trimmed        18.22   5.588  0.1428   39.13   0.1111    0.08258    0.08256      0.01659   no
+    creature  sampled    scan (defaults)                11.11   11.66  0.1456   80.06   0.01804   0.005574   0.003437               no
+    creature  sampled    scan one_sided, model_faces    21.92   11.39  0.1485   76.68   0.01195   0.005337   0.0007053              no
+    creature  half scan  scan one_sided, model_faces    19.93   9.074  0.1442   62.93   0.09912   0.07679    0.07674      0.01666   no
+    creature  surface    point_to_surface (defaults)    37.44   19.23  0.1535   125.3   0.02075   0.00736    0.002416               no
+    blob      clean      descent adam, 10 of 500 steps  8.505   425.3  0.1042   4081    0.2579    0.02338    0.02266                no (projected time)
+    blob      clean      scan (defaults)                24.49   8.151  0.09945  81.96   0.07418   0.007445   0.0005871              no
+    blob      noise      scan (defaults)                8.102   8.296  0.09992  83.02   0.08772   0.008201   0.0008776              no
+    blob      outliers   scan (defaults)                8.735   8.877  0.1022   86.88   0.07419   0.007652   0.0004557              no
+    blob      outliers   scan robust=True               5.167   5.008  0.1145   43.75   0.0748    0.007724   0.0005727              no
+    blob      outliers   scan robust='trimmed'          24.73   11.73  0.1067   109.9   0.07725   0.007718   0.0006009              no
+    blob      noise      scan robust=True               4.708   4.875  0.1018   47.89   0.06995   0.009425   0.001213               no
+    blob      partial    scan one_sided=True            19.16   6.673  0.1084   61.54   0.09235   0.04705    0.04699      0.03652   no
+    blob      partial    scan one_sided, trimmed        17.79   4.518  0.1202   37.58   0.1402    0.06015    0.06013      0.0505    no
+    blob      sampled    scan (defaults)                9.101   9.261  0.1001   92.53   0.06258   0.009681   0.0004879              no
+    blob      sampled    scan one_sided, model_faces    19.3    9.014  0.1091   82.6    0.07091   0.009511   0.0005955              no
+    blob      half scan  scan one_sided, model_faces    19.33   7.358  0.09875  74.51   0.0923    0.0392     0.03912      0.02965   no
+    blob      surface    point_to_surface (defaults)    38.45   16.18  0.1026   157.8   0.1005    0.009534   0.004185               no
 
     model     pairs         kd-tree s  dense jax s  dense / tree
     --------  ------------  ---------  -----------  ------------
-    spot      11714 x 5000  0.01425    0.8019       56.26
-    creature  11462 x 5000  0.01355    0.739        54.56
-    blob      10242 x 5000  0.01163    0.6068       52.19
+    spot      11714 x 5000  0.01261    0.6466       51.26
+    creature  11462 x 5000  0.01242    0.6431       51.8
+    blob      10242 x 5000  0.0117     0.577        49.3
 
 Five known deformations (seeds 0-4; the table above is deformation 2 of Spot and 0 of the
 creature and the blob): clean clouds with the defaults and with `robust=True`, noisy clouds with
@@ -93,78 +99,78 @@ the defaults and clouds with outliers with `robust=True` (bounds doubled for the
 
     model     deformation  target    mean, max disp  method            s      bind s  x bind  cage      model err  surface err  chamfer / truth's  goal
     --------  -----------  --------  --------------  ----------------  -----  ------  ------  --------  ---------  -----------  -----------------  ----
-    spot      0            clean     0.080, 0.220    scan (defaults)   21.23  0.3195  66.45   0.009556  0.0038     0.001891     0.9939             yes
-    spot      0            clean     0.080, 0.220    scan robust=True  10.56  0.3628  29.1    0.009461  0.003787   0.001881     0.9942             yes
-    spot      0            noise     0.080, 0.220    scan (defaults)   19.88  0.2838  70.07   0.02416   0.007952   0.003554     1.01               yes
-    spot      0            outliers  0.080, 0.220    scan robust=True  10.6   0.327   32.42   0.01439   0.005602   0.002983     0.9987             yes
-    spot      1            clean     0.080, 0.233    scan (defaults)   26.65  0.4595  58      0.01272   0.004663   0.003397     0.9964             yes
-    spot      1            clean     0.080, 0.233    scan robust=True  14.33  0.4666  30.71   0.02258   0.007159   0.004404     1.003              no
-    spot      1            noise     0.080, 0.233    scan (defaults)   27.69  0.409   67.71   0.04253   0.008094   0.007158     1.005              no
-    spot      1            outliers  0.080, 0.233    scan robust=True  9.796  0.4093  23.93   0.02242   0.007147   0.004821     0.9991             yes
-    spot      2            clean     0.080, 0.277    scan (defaults)   19.27  0.2957  65.16   0.005271  0.002239   0.001324     0.9939             yes
-    spot      2            clean     0.080, 0.277    scan robust=True  12.99  0.4504  28.84   0.02346   0.007321   0.001613     1.008              no
-    spot      2            noise     0.080, 0.277    scan (defaults)   25.25  0.4465  56.56   0.01959   0.005781   0.002875     1.004              yes
-    spot      2            outliers  0.080, 0.277    scan robust=True  13.31  0.4328  30.76   0.004491  0.002039   0.001104     0.9985             yes
-    spot      3            clean     0.080, 0.233    scan (defaults)   27.5   0.5204  52.85   0.004138  0.001774   0.001012     0.9933             yes
-    spot      3            clean     0.080, 0.233    scan robust=True  15.56  0.6249  24.91   0.004126  0.001834   0.001025     0.9933             yes
-    spot      3            noise     0.080, 0.233    scan (defaults)   29.24  0.4444  65.8    0.02331   0.007108   0.003108     1.013              yes
-    spot      3            outliers  0.080, 0.233    scan robust=True  12.91  0.5434  23.75   0.0204    0.007122   0.001403     0.9995             yes
-    spot      4            clean     0.080, 0.212    scan (defaults)   20.52  0.3566  57.55   0.009656  0.00412    0.001887     0.9937             yes
-    spot      4            clean     0.080, 0.212    scan robust=True  11.28  0.3868  29.17   0.009624  0.004092   0.001894     0.9938             yes
-    spot      4            noise     0.080, 0.212    scan (defaults)   28     0.3425  81.75   0.0283    0.008401   0.00377      1.01               yes
-    spot      4            outliers  0.080, 0.212    scan robust=True  12.94  0.5422  23.87   0.0169    0.006593   0.003232     0.9987             yes
-    creature  0            clean     0.080, 0.309    scan (defaults)   21.8   0.2395  91.02   0.006067  0.00314    0.001165     0.9949             yes
-    creature  0            clean     0.080, 0.309    scan robust=True  10.31  0.3872  26.63   0.004388  0.002254   0.0005818    0.9957             yes
-    creature  0            noise     0.080, 0.309    scan (defaults)   19.61  0.3235  60.6    0.01598   0.005192   0.004066     1.001              yes
-    creature  0            outliers  0.080, 0.309    scan robust=True  7.342  0.1613  45.51   0.006498  0.003553   0.0008011    0.9992             yes
-    creature  1            clean     0.080, 0.284    scan (defaults)   14.41  0.1573  91.59   0.005267  0.003485   0.0008316    0.9949             yes
-    creature  1            clean     0.080, 0.284    scan robust=True  7.983  0.1715  46.56   0.004018  0.001307   0.0005193    0.9958             yes
-    creature  1            noise     0.080, 0.284    scan (defaults)   15.25  0.1607  94.88   0.02997   0.007823   0.003325     1.017              yes
-    creature  1            outliers  0.080, 0.284    scan robust=True  7.171  0.1508  47.54   0.005474  0.002117   0.0006503    0.9985             yes
-    creature  2            clean     0.080, 0.289    scan (defaults)   15.4   0.2343  65.7    0.006089  0.003315   0.001169     0.9953             yes
-    creature  2            clean     0.080, 0.289    scan robust=True  7.823  0.1552  50.41   0.02371   0.007276   0.003008     0.9987             no
-    creature  2            noise     0.080, 0.289    scan (defaults)   14.97  0.3329  44.99   0.02202   0.006673   0.005209     1.01               yes
-    creature  2            outliers  0.080, 0.289    scan robust=True  7.28   0.1557  46.75   0.02109   0.006647   0.00244      0.9994             yes
-    creature  3            clean     0.080, 0.287    scan (defaults)   16.48  0.2101  78.46   0.008047  0.002586   0.001586     0.9942             yes
-    creature  3            clean     0.080, 0.287    scan robust=True  7.771  0.1994  38.97   0.005887  0.001095   0.0005817    0.9953             yes
-    creature  3            noise     0.080, 0.287    scan (defaults)   16.9   0.1999  84.56   0.0296    0.006618   0.005612     1.009              yes
-    creature  3            outliers  0.080, 0.287    scan robust=True  10.1   0.1896  53.27   0.006575  0.001265   0.0006875    0.9991             yes
-    creature  4            clean     0.080, 0.307    scan (defaults)   14.32  0.191   74.97   0.002693  0.001403   0.0005504    0.9955             yes
-    creature  4            clean     0.080, 0.307    scan robust=True  7.5    0.1481  50.66   0.003065  0.001425   0.0005393    0.9955             yes
-    creature  4            noise     0.080, 0.307    scan (defaults)   15.36  0.1486  103.4   0.01719   0.007023   0.003824     1.005              no
-    creature  4            outliers  0.080, 0.307    scan robust=True  8.132  0.1517  53.61   0.004353  0.001941   0.0006213    0.9989             yes
-    blob      0            clean     0.080, 0.303    scan (defaults)   14.49  0.1093  132.6   0.07491   0.007626   0.0005906    1.106              no
-    blob      0            clean     0.080, 0.303    scan robust=True  7.256  0.1438  50.47   0.07756   0.0078     0.0005649    1.111              no
-    blob      0            noise     0.080, 0.303    scan (defaults)   13.57  0.2173  62.45   0.08734   0.00813    0.0008782    1.055              no
-    blob      0            outliers  0.080, 0.303    scan robust=True  9.032  0.2102  42.97   0.07586   0.007714   0.0005738    1.016              no
-    blob      1            clean     0.080, 0.279    scan (defaults)   13.85  0.2284  60.61   0.0681    0.01079    0.0008849    1.189              no
-    blob      1            clean     0.080, 0.279    scan robust=True  6.396  0.1123  56.96   0.07429   0.01074    0.001159     1.207              no
-    blob      1            noise     0.080, 0.279    scan (defaults)   13.39  0.1163  115.1   0.0707    0.01097    0.001297     1.072              no
-    blob      1            outliers  0.080, 0.279    scan robust=True  8.223  0.175   46.98   0.06473   0.01117    0.001159     1.027              no
-    blob      2            clean     0.080, 0.328    scan (defaults)   18.06  0.1595  113.2   0.06783   0.009139   0.0006368    1.124              no
-    blob      2            clean     0.080, 0.328    scan robust=True  7.831  0.2643  29.63   0.06793   0.009654   0.0006716    1.124              no
-    blob      2            noise     0.080, 0.328    scan (defaults)   13.39  0.2161  61.95   0.0781    0.008983   0.001202     1.062              no
-    blob      2            outliers  0.080, 0.328    scan robust=True  6.737  0.1087  61.99   0.06779   0.009398   0.0006856    1.019              no
-    blob      3            clean     0.080, 0.292    scan (defaults)   13.13  0.1514  86.75   0.06464   0.00914    0.000688     1.153              no
-    blob      3            clean     0.080, 0.292    scan robust=True  6.786  0.2181  31.11   0.06462   0.009155   0.0007011    1.152              no
-    blob      3            noise     0.080, 0.292    scan (defaults)   14.71  0.1332  110.5   0.07156   0.00881    0.001244     1.055              no
-    blob      3            outliers  0.080, 0.292    scan robust=True  7.496  0.1198  62.56   0.06751   0.009056   0.0007711    1.023              no
-    blob      4            clean     0.080, 0.291    scan (defaults)   14.65  0.1073  136.5   0.07519   0.009432   0.0005262    1.136              no
-    blob      4            clean     0.080, 0.291    scan robust=True  6.779  0.217   31.24   0.0747    0.009389   0.0006647    1.143              no
-    blob      4            noise     0.080, 0.291    scan (defaults)   16.3   0.1218  133.9   0.08667   0.009826   0.001035     1.075              no
-    blob      4            outliers  0.080, 0.291    scan robust=True  8.297  0.167   49.68   0.07469   0.009407   0.0006912    1.018              no
-    spot clean scan (defaults): goal met on 5 of 5 deformations; cage median 0.009556, worst 0.01272; model median 0.0038, worst 0.004663
-    spot clean scan robust=True: goal met on 3 of 5 deformations; cage median 0.009624, worst 0.02346; model median 0.004092, worst 0.007321
-    spot noise scan (defaults): goal met on 4 of 5 deformations; cage median 0.02416, worst 0.04253; model median 0.007952, worst 0.008401
-    spot outliers scan robust=True: goal met on 5 of 5 deformations; cage median 0.0169, worst 0.02242; model median 0.006593, worst 0.007147
-    creature clean scan (defaults): goal met on 5 of 5 deformations; cage median 0.006067, worst 0.008047; model median 0.00314, worst 0.003485
-    creature clean scan robust=True: goal met on 4 of 5 deformations; cage median 0.004388, worst 0.02371; model median 0.001425, worst 0.007276
-    creature noise scan (defaults): goal met on 4 of 5 deformations; cage median 0.02202, worst 0.02997; model median 0.006673, worst 0.007823
-    creature outliers scan robust=True: goal met on 5 of 5 deformations; cage median 0.006498, worst 0.02109; model median 0.002117, worst 0.006647
-    blob clean scan (defaults): goal met on 0 of 5 deformations; cage median 0.0681, worst 0.07519; model median 0.00914, worst 0.01079
-    blob clean scan robust=True: goal met on 0 of 5 deformations; cage median 0.07429, worst 0.07756; model median 0.009389, worst 0.01074
-    blob noise scan (defaults): goal met on 0 of 5 deformations; cage median 0.0781, worst 0.08734; model median 0.008983, worst 0.01097
-    blob outliers scan robust=True: goal met on 0 of 5 deformations; cage median 0.06779, worst 0.07586; model median 0.009398, worst 0.01117
+    spot      0            clean     0.080, 0.220    scan (defaults)   12.23  0.2757  44.36   0.009492  0.00377    0.001884     0.9938             yes
+    spot      0            clean     0.080, 0.220    scan robust=True  6.47   0.264   24.51   0.009477  0.003794   0.001886     0.9942             yes
+    spot      0            noise     0.080, 0.220    scan (defaults)   12.76  0.2865  44.54   0.02463   0.007999   0.003549     1.011              yes
+    spot      0            outliers  0.080, 0.220    scan robust=True  6.144  0.2521  24.37   0.01426   0.005564   0.002962     0.9987             yes
+    spot      1            clean     0.080, 0.233    scan (defaults)   12.49  0.2671  46.76   0.01277   0.004671   0.003344     0.9963             yes
+    spot      1            clean     0.080, 0.233    scan robust=True  6.852  0.2566  26.7    0.0226    0.007211   0.004433     1.003              no
+    spot      1            noise     0.080, 0.233    scan (defaults)   15.57  0.3427  45.42   0.04198   0.007943   0.006457     1.004              no
+    spot      1            outliers  0.080, 0.233    scan robust=True  6.339  0.2745  23.09   0.02243   0.007149   0.004827     0.9991             yes
+    spot      2            clean     0.080, 0.277    scan (defaults)   13.16  0.2574  51.11   0.005231  0.002239   0.001326     0.9939             yes
+    spot      2            clean     0.080, 0.277    scan robust=True  7.268  0.2594  28.01   0.0235    0.007345   0.001624     1.008              no
+    spot      2            noise     0.080, 0.277    scan (defaults)   14.08  0.2655  53.02   0.01942   0.005801   0.002876     1.004              yes
+    spot      2            outliers  0.080, 0.277    scan robust=True  6.699  0.2732  24.52   0.004522  0.00203    0.001103     0.9985             yes
+    spot      3            clean     0.080, 0.233    scan (defaults)   13.25  0.2677  49.49   0.004138  0.001784   0.001005     0.9933             yes
+    spot      3            clean     0.080, 0.233    scan robust=True  6.018  0.2633  22.85   0.004126  0.001838   0.001017     0.9932             yes
+    spot      3            noise     0.080, 0.233    scan (defaults)   13.05  0.2514  51.93   0.02311   0.006989   0.00311      1.012              yes
+    spot      3            outliers  0.080, 0.233    scan robust=True  6.066  0.2615  23.2    0.02053   0.007044   0.001406     0.9995             yes
+    spot      4            clean     0.080, 0.212    scan (defaults)   12.27  0.266   46.12   0.009652  0.00412    0.001887     0.9936             yes
+    spot      4            clean     0.080, 0.212    scan robust=True  6.911  0.2624  26.34   0.009592  0.004085   0.001887     0.9938             yes
+    spot      4            noise     0.080, 0.212    scan (defaults)   13.35  0.2582  51.68   0.02829   0.008416   0.003772     1.01               yes
+    spot      4            outliers  0.080, 0.212    scan robust=True  6.885  0.2533  27.18   0.01691   0.006595   0.003224     0.9987             yes
+    creature  0            clean     0.080, 0.309    scan (defaults)   10.84  0.1389  78.04   0.008383  0.003159   0.001148     0.9949             yes
+    creature  0            clean     0.080, 0.309    scan robust=True  5.498  0.1479  37.17   0.004356  0.002233   0.0005838    0.9957             yes
+    creature  0            noise     0.080, 0.309    scan (defaults)   11.27  0.1811  62.24   0.01668   0.005848   0.003691     0.9999             yes
+    creature  0            outliers  0.080, 0.309    scan robust=True  5.749  0.1491  38.57   0.006488  0.003545   0.0007926    0.9992             yes
+    creature  1            clean     0.080, 0.284    scan (defaults)   11.14  0.148   75.24   0.005541  0.002082   0.0009083    0.9944             yes
+    creature  1            clean     0.080, 0.284    scan robust=True  5.556  0.1523  36.47   0.003919  0.001304   0.0005155    0.9957             yes
+    creature  1            noise     0.080, 0.284    scan (defaults)   11.45  0.1432  79.98   0.03149   0.007676   0.003762     1.017              yes
+    creature  1            outliers  0.080, 0.284    scan robust=True  5.315  0.1548  34.33   0.005464  0.002111   0.0006455    0.9985             yes
+    creature  2            clean     0.080, 0.289    scan (defaults)   10.96  0.1493  73.4    0.006033  0.003305   0.001161     0.9954             yes
+    creature  2            clean     0.080, 0.289    scan robust=True  5.37   0.1541  34.85   0.02613   0.00746    0.003259     0.9993             no
+    creature  2            noise     0.080, 0.289    scan (defaults)   11.18  0.1487  75.19   0.02197   0.006703   0.005211     1.01               yes
+    creature  2            outliers  0.080, 0.289    scan robust=True  5.455  0.2188  24.94   0.0179    0.005624   0.002089     0.9993             yes
+    creature  3            clean     0.080, 0.287    scan (defaults)   10.5   0.1494  70.26   0.008213  0.002588   0.001584     0.9942             yes
+    creature  3            clean     0.080, 0.287    scan robust=True  5.637  0.1404  40.16   0.005839  0.001098   0.0005668    0.9953             yes
+    creature  3            noise     0.080, 0.287    scan (defaults)   13.5   0.1845  73.15   0.03078   0.007021   0.005928     1.005              yes
+    creature  3            outliers  0.080, 0.287    scan robust=True  7.067  0.2135  33.1    0.006562  0.001262   0.0006916    0.9991             yes
+    creature  4            clean     0.080, 0.307    scan (defaults)   11.13  0.1487  74.84   0.002628  0.001355   0.0005626    0.9955             yes
+    creature  4            clean     0.080, 0.307    scan robust=True  5.886  0.1654  35.59   0.003139  0.001425   0.0005441    0.9955             yes
+    creature  4            noise     0.080, 0.307    scan (defaults)   10.7   0.1631  65.59   0.01587   0.007009   0.003826     1.005              yes
+    creature  4            outliers  0.080, 0.307    scan robust=True  5.581  0.1402  39.81   0.004334  0.001954   0.0006207    0.9989             yes
+    blob      0            clean     0.080, 0.303    scan (defaults)   9.521  0.1057  90.09   0.07418   0.007445   0.0005871    1.107              no
+    blob      0            clean     0.080, 0.303    scan robust=True  4.796  0.1072  44.73   0.07653   0.007694   0.0005231    1.088              no
+    blob      0            noise     0.080, 0.303    scan (defaults)   9.355  0.1358  68.9    0.08772   0.008201   0.0008776    1.057              no
+    blob      0            outliers  0.080, 0.303    scan robust=True  4.897  0.1137  43.07   0.0748    0.007724   0.0005727    1.016              no
+    blob      1            clean     0.080, 0.279    scan (defaults)   11.21  0.114   98.38   0.06714   0.01104    0.0008505    1.19               no
+    blob      1            clean     0.080, 0.279    scan robust=True  5.658  0.179   31.61   0.07215   0.01087    0.001089     1.207              no
+    blob      1            noise     0.080, 0.279    scan (defaults)   11.58  0.1458  79.42   0.06953   0.01062    0.001319     1.073              no
+    blob      1            outliers  0.080, 0.279    scan robust=True  6.675  0.2583  25.84   0.06465   0.01114    0.001159     1.028              no
+    blob      2            clean     0.080, 0.328    scan (defaults)   10.54  0.143   73.67   0.06803   0.00937    0.0006659    1.126              no
+    blob      2            clean     0.080, 0.328    scan robust=True  4.789  0.1071  44.73   0.06819   0.009674   0.0006953    1.131              no
+    blob      2            noise     0.080, 0.328    scan (defaults)   9.393  0.1415  66.38   0.07906   0.009053   0.001182     1.061              no
+    blob      2            outliers  0.080, 0.328    scan robust=True  4.655  0.101   46.08   0.06743   0.009496   0.0006795    1.019              no
+    blob      3            clean     0.080, 0.292    scan (defaults)   8.668  0.1027  84.41   0.06598   0.009083   0.0006906    1.155              no
+    blob      3            clean     0.080, 0.292    scan robust=True  4.909  0.1075  45.66   0.06449   0.009133   0.0006909    1.152              no
+    blob      3            noise     0.080, 0.292    scan (defaults)   8.455  0.1018  83.09   0.07933   0.009048   0.001144     1.056              no
+    blob      3            outliers  0.080, 0.292    scan robust=True  4.322  0.1011  42.76   0.06754   0.00901    0.0007642    1.023              no
+    blob      4            clean     0.080, 0.291    scan (defaults)   8.73   0.0993  87.92   0.07507   0.00945    0.000521     1.137              no
+    blob      4            clean     0.080, 0.291    scan robust=True  4.548  0.1051  43.28   0.0747    0.009395   0.00066      1.143              no
+    blob      4            noise     0.080, 0.291    scan (defaults)   9.308  0.1013  91.9    0.08685   0.009832   0.001035     1.074              no
+    blob      4            outliers  0.080, 0.291    scan robust=True  4.592  0.1133  40.53   0.07506   0.009403   0.0007114    1.018              no
+    spot clean scan (defaults): goal met on 5 of 5 deformations; cage median 0.009492, worst 0.01277; model median 0.00377, worst 0.004671
+    spot clean scan robust=True: goal met on 3 of 5 deformations; cage median 0.009592, worst 0.0235; model median 0.004085, worst 0.007345
+    spot noise scan (defaults): goal met on 4 of 5 deformations; cage median 0.02463, worst 0.04198; model median 0.007943, worst 0.008416
+    spot outliers scan robust=True: goal met on 5 of 5 deformations; cage median 0.01691, worst 0.02243; model median 0.006595, worst 0.007149
+    creature clean scan (defaults): goal met on 5 of 5 deformations; cage median 0.006033, worst 0.008383; model median 0.002588, worst 0.003305
+    creature clean scan robust=True: goal met on 4 of 5 deformations; cage median 0.004356, worst 0.02613; model median 0.001425, worst 0.00746
+    creature noise scan (defaults): goal met on 5 of 5 deformations; cage median 0.02197, worst 0.03149; model median 0.007009, worst 0.007676
+    creature outliers scan robust=True: goal met on 5 of 5 deformations; cage median 0.006488, worst 0.0179; model median 0.002111, worst 0.005624
+    blob clean scan (defaults): goal met on 0 of 5 deformations; cage median 0.06803, worst 0.07507; model median 0.00937, worst 0.01104
+    blob clean scan robust=True: goal met on 0 of 5 deformations; cage median 0.07215, worst 0.07653; model median 0.009395, worst 0.01087
+    blob noise scan (defaults): goal met on 0 of 5 deformations; cage median 0.07933, worst 0.08772; model median 0.009053, worst 0.01062
+    blob outliers scan robust=True: goal met on 0 of 5 deformations; cage median 0.06754, worst 0.07506; model median 0.009403, worst 0.01114
 """
 
 from __future__ import annotations

@@ -10,8 +10,9 @@ cage, under large deformations.
    stages) and an as-rigid-as-possible cage prior (Sorkine & Alexa 2007) whose weight decreases
    stage by stage, ending with free vertices. Within a stage, `iterations` times: match nearest
    neighbours on the host (a KD-tree over the target built once, one over the posed points, or
-   libigl's AABB tree over the target triangles or the posed ones, with `model_faces`), then `inner_steps` L-BFGS steps on the loss
-   with those matches fixed (one jitted `lax.scan`; the matched distances are differentiated).
+   libigl's AABB tree over the target triangles, or over the posed ones with `model_faces`), then
+   `inner_steps` L-BFGS steps on the loss with those matches fixed (one jitted `lax.scan`; the
+   matched distances are differentiated).
 
 The stiff prior first recovers the large, smooth part of the deformation, where nearest neighbours
 are still far from their true partners and a free descent falls into a wrong local minimum; the
@@ -62,8 +63,8 @@ class ScanSchedule(eqx.Module):
       posed model (both by local PCA, Hoppe et al. 1992; with `model_faces`, that of the matched
       posed triangle). One-sided fits have the target-to-model term alone: on the half scans of
       `bench_fitting.py` its point-to-plane part took the seen half of Spot from 0.0078 of the
-      diagonal to 0.0039 and that of the creature from 0.087 to 0.013. A large weight lets ICP converge along
-      the surface but leaves the model free to slide within it; the last stage lowers it so that
+      diagonal to 0.0039 and that of the creature from 0.087 to 0.013. A large weight lets ICP
+      converge along the surface but leaves the model free to slide within it; the last stage lowers it so that
       the plain distances pin that sliding down. Default `(1000, 1000, 1000, 100, 1000, 10)`:
       on Spot with a 5,000-point cloud (`bench_fitting.py`, deformation 2) the posed model ends
       0.0022 of the diagonal from the true one (largest cage-vertex error 0.0055); a last stage
