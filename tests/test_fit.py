@@ -338,9 +338,10 @@ def test_model_faces_gradients_match_finite_differences(setup):
     weights = rng.dirichlet(np.ones(3), 50)
     normals = rng.normal(size=(50, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    matches = Matches(jnp.asarray(rng.integers(0, 50, len(model))), jnp.asarray(faces[rng.integers(0, len(faces), 50)]),
-                      plane=jnp.asarray(10.0), model_normals=jnp.asarray(normals), scales=jnp.asarray([0.3, 0.05]),
-                      target_weights=jnp.asarray(weights))
+    matched_faces = faces[rng.integers(0, len(faces), 50)]
+    matches = Matches(jnp.asarray(rng.integers(0, 50, len(model))), jnp.asarray(matched_faces),
+                      plane=jnp.asarray(10.0), model_normals=jnp.asarray(normals),
+                      scales=jnp.asarray([0.3, 0.05]), target_weights=jnp.asarray(weights))
     g = jax.jit(lambda x: data_term("chamfer", binding.deform(x), jnp.asarray(target), None, 2.0,
                                     robust="geman_mcclure", one_sided=True, matches=matches))
     check_grads(g, (x0,), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)

@@ -30,8 +30,8 @@ class FitObjective(eqx.Module):
     """The objective of `fit_cage` and `fitting_loss`, as one frozen value: `loss`,
     `target_faces`, `constraints` and the term weights `constraint_weight`, `data_weight`,
     `smoothness`, `edge_length`, `rigidity`; `symmetry`; the robust penalty `robust`,
-    `robust_scale`, `trim`; `one_sided`; `model_faces` (each as described in `fit_cage`). Both functions take
-    these fields as keywords too, which override those of a given objective."""
+    `robust_scale`, `trim`; `one_sided`; `model_faces` (each as described in `fit_cage`). Both
+    functions take these fields as keywords too, which override those of a given objective."""
 
     loss: str = eqx.field(static=True, default="correspondence")
     target_faces: Any = None
@@ -186,12 +186,13 @@ def _prepare_fit(binding, target, objective: FitObjective):
 
 def _model_faces(model_faces, loss: str, n_points: int) -> Array:
     if loss == "correspondence":
-        raise OptionError("model_faces applies to the nearest-neighbour losses 'chamfer' and 'point_to_surface'")
+        raise OptionError("model_faces applies to the nearest-neighbour losses 'chamfer' and "
+                          "'point_to_surface'")
     faces = np.asarray(model_faces)
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0 or not np.issubdtype(faces.dtype, np.integer) \
-            or faces.min() < 0 or faces.max() >= n_points:
-        raise CagejaxError(f"model_faces must be (f, 3) integer indices into the {n_points} bound points, got "
-                           f"{faces.dtype} array of shape {faces.shape}")
+    shape_ok = faces.ndim == 2 and faces.shape[1] == 3 and faces.shape[0] > 0
+    if not (shape_ok and np.issubdtype(faces.dtype, np.integer) and 0 <= faces.min() and faces.max() < n_points):
+        raise CagejaxError(f"model_faces must be (f, 3) integer indices into the {n_points} bound points, "
+                           f"got a {faces.dtype} array of shape {faces.shape}")
     return jnp.asarray(faces, dtype=jnp.int32)
 
 

@@ -173,7 +173,8 @@ class Matches(eqx.Module):
 
 
 def data_term(kind: str, posed, target, corners, scale, *, robust: str = "none", robust_scale=0.0, trim=0.0,
-              one_sided: bool = False, matches: Matches | None = None, model_faces: Array | None = None) -> Array:
+              one_sided: bool = False, matches: Matches | None = None,
+              model_faces: Array | None = None) -> Array:
     """Data term of the fitting losses, relative to the diagonal `scale`.
 
     `correspondence`: `mean_i |p_i - t_i|^2`. `chamfer`: the symmetric Chamfer distance

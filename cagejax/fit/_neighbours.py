@@ -83,7 +83,8 @@ def cloud_normals(points: np.ndarray, k: int = 12, neighbours: np.ndarray | None
     nb = points[idx]
     nb -= nb.mean(axis=1, keepdims=True)
     x, y, z = nb[..., 0], nb[..., 1], nb[..., 2]
-    cov = np.stack([(x * x).sum(1), (y * y).sum(1), (z * z).sum(1), (x * y).sum(1), (x * z).sum(1), (y * z).sum(1)])
+    cov = np.stack([(x * x).sum(1), (y * y).sum(1), (z * z).sum(1),
+                    (x * y).sum(1), (x * z).sum(1), (y * z).sum(1)])
     normals, ok = _least_eigenvectors(cov)
     if not ok.all():  # a repeated least eigenvalue (e.g. collinear neighbours): LAPACK for those
         bad = np.flatnonzero(~ok)

@@ -64,10 +64,11 @@ class ScanSchedule(eqx.Module):
       posed triangle). One-sided fits have the target-to-model term alone: on the half scans of
       `bench_fitting.py` its point-to-plane part took the seen half of Spot from 0.0078 of the
       diagonal to 0.0039 and that of the creature from 0.087 to 0.013. A large weight lets ICP
-      converge along the surface but leaves the model free to slide within it; the last stage lowers it so that
-      the plain distances pin that sliding down. Default `(1000, 1000, 1000, 100, 1000, 10)`:
-      on Spot with a 5,000-point cloud (`bench_fitting.py`, deformation 2) the posed model ends
-      0.0022 of the diagonal from the true one (largest cage-vertex error 0.0055); a last stage
+      converge along the surface but leaves the model free to slide within it; the last stage
+      lowers it so that the plain distances pin that sliding down. Default
+      `(1000, 1000, 1000, 100, 1000, 10)`: on Spot with a 5,000-point cloud (`bench_fitting.py`,
+      deformation 2) the posed model ends 0.0022 of the diagonal from the true one (largest
+      cage-vertex error 0.0052); a last stage
       at 1000 left 0.0076 (0.023), almost all of it sliding along the surface; at 0 (the
       Chamfer distance itself) 0.0071 (0.018).
     - `iterations`: nearest-neighbour matchings per stage (default 20); `inner_steps`: L-BFGS
